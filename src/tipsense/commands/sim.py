@@ -1,0 +1,42 @@
+"""Verbs of the digital twin: simulate, preview."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from .common import app, parse_size, user_errors
+
+
+@app.command()
+@user_errors
+def simulate(
+    out: Path = typer.Option(..., "--out", help="Study folder to create (one raw session per trajectory)."),
+    trajectories: int = typer.Option(6, "--trajectories", min=1, help="Number of sessions (takes) to record."),
+    seconds: float = typer.Option(20.0, "--seconds", min=2.0, help="Length of each take after the sync flash, s."),
+    marker: bool = typer.Option(True, "--marker/--no-marker", help="White circular marker on the base."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed writes the same bytes."),
+    size: str = typer.Option("480x360", "--size", help="Camera resolution WIDTHxHEIGHT."),
+):
+    """Record a simulated study with the digital twin of the rig."""
+    from ..sim.study import simulate_study
+
+    sessions = simulate_study(
+        out, trajectories=trajectories, seconds=seconds, marker=marker, seed=seed, size=parse_size(size)
+    )
+    typer.echo(f"wrote {len(sessions)} sessions to {out}")
+
+
+@app.command()
+@user_errors
+def preview(
+    out: Path = typer.Option(..., "--out", help="PNG file to write."),
+    seed: int = typer.Option(0, "--seed", help="Random seed."),
+    size: str = typer.Option("480x360", "--size", help="Camera resolution WIDTHxHEIGHT."),
+):
+    """Draw a grid of simulated frames across bend, lighting, wear and marker."""
+    from ..sim.preview import write_preview
+
+    write_preview(out, seed=seed, size=parse_size(size))
+    typer.echo(f"wrote {out}")

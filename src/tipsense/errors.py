@@ -1,0 +1,54 @@
+"""Errors a user can act on: each names the file and, where it applies, the line, column or frame.
+
+The CLI turns any TipsenseError into one line on stderr and a non-zero exit; anything else is a bug.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class TipsenseError(Exception):
+    """Base class: a problem with the user's input, output folder or request."""
+
+    exit_code = 2
+
+
+class InputError(TipsenseError):
+    """Bad input data. Formats as ``file:line:column: message`` (or ``file: frame N: message``)."""
+
+    def __init__(
+        self,
+        path: str | Path | None,
+        message: str,
+        *,
+        line: int | None = None,
+        column: int | str | None = None,
+        frame: int | None = None,
+    ):
+        self.path = None if path is None else Path(path)
+        self.message = message
+        self.line = line
+        self.column = column
+        self.frame = frame
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = "" if self.path is None else str(self.path)
+        if self.line is not None:
+            where += f":{self.line}"
+            if self.column is not None:
+                where += f":{self.column}"
+        elif self.column is not None:
+            where += f": column {self.column}"
+        if self.frame is not None:
+            where += f": frame {self.frame}"
+        return f"{where}: {self.message}" if where else self.message
+
+
+class OutputExistsError(TipsenseError):
+    """The output folder or file is already there; we never overwrite a user's results silently."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        super().__init__(f"{self.path}: already exists; choose another --out or remove it first")
