@@ -1,0 +1,125 @@
+"""The demo's report: what was simulated, how well the model does on unseen trajectories against
+the baselines, how the live estimator tracked the truth, and how fast each stage runs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from .document import Document  # noqa: E402
+from .io.video import open_video  # noqa: E402
+
+
+def _sample_frames(study: Path, out_png: Path, *, per_row: int = 4) -> Path:
+    """A grid of camera frames: a few sessions (builds, lighting, wear) x both cameras, mid-take."""
+    sessions = sorted(p for p in study.iterdir() if (p / "cam0.mp4").is_file())[:per_row]
+    fig, axes = plt.subplots(2, len(sessions), figsize=(3.2 * len(sessions), 5.0), squeeze=False)
+    for col, session in enumerate(sessions):
+        for row, cam in enumerate(("cam0", "cam1")):
+            reader = open_video(session / f"{cam}.mp4")
+            target = max(reader.frame_count // 2, 1) if reader.frame_count else 60
+            frame = None
+            for index, _t, image in reader:
+                frame = image
+                if index >= target:
+                    break
+            ax = axes[row][col]
+            if frame is not None:
+                ax.imshow(frame)
+            ax.set_title(f"{session.name} {cam}", fontsize=8)
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+    return out_png
+
+
+def _live_plot(live: pd.DataFrame, out_png: Path) -> Path:
+    fig, axes = plt.subplots(3, 1, figsize=(8, 5.5), sharex=True)
+    t = live["t"] - live["t"].iloc[0]
+    for ax, axis in zip(axes, "xyz"):
+        ax.plot(t, live[axis], label="truth (simulator)", lw=1.3)
+        ax.plot(t, live["p" + axis], label="live estimate (ONNX)", lw=0.9, ls="--", color="k")
+        ax.set_ylabel(f"{axis} (mm)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time since first frame (s)")
+    fig.suptitle("Live estimator over an unseen test trajectory")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=100)
+    plt.close(fig)
+    return out_png
+
+
+def _error_rows(metrics: dict, baselines: dict) -> list[list[object]]:
+    def row(name: str, m: dict) -> list[object]:
+        mse = m["mse_mm2"]
+        return [name, mse["x"], mse["y"], mse["z"], mse["x"] + mse["y"] + mse["z"],
+                m["euclid_mm"]["mean"], m["euclid_mm"]["median"], m["euclid_mm"]["p95"]]
+
+    rows = [row("SimpleCNN (seed recipe)", metrics)]
+    rows += [row(f"baseline: {name}", m) for name, m in baselines.items()]
+    return rows
+
+
+def write_demo_report(out: Path, summary: dict, *, predictions: pd.DataFrame, live: pd.DataFrame, video: Path):
+    plots = out / "plots"
+    plots.mkdir(exist_ok=True)
+    doc = Document("tipsense demo report")
+    study = json.loads((out / "study" / "study.json").read_text()) if (out / "study" / "study.json").is_file() else {}
+
+    cfg = summary["study"]
+    doc.paragraph(
+        "Everything below was produced by `tipsense demo` on the digital twin of the HSA finger rig: "
+        f"{cfg['trajectories']} simulated takes of {cfg['seconds']:g} s, two in-finger cameras at "
+        f"{cfg['size'][0]}x{cfg['size'][1]} and 30 fps, OptiTrack-style mocap at 60 Hz, base marker on. "
+        "The model is trained on some trajectories and judged on whole trajectories it never saw."
+    )
+    doc.heading("Rig and study")
+    sessions = study.get("sessions", [])
+    if sessions:
+        keys = [k for k in ("name", "build", "wear", "lighting", "trajectory_kind") if k in sessions[0]]
+        doc.table(keys, [[s.get(k, "") for k in keys] for s in sessions])
+    prep = summary["prepare"]
+    doc.code(json.dumps(prep, indent=2, default=float)[:3000])
+    doc.image(_sample_frames(out / "study", plots / "sample_frames.png").relative_to(out),
+              "Sample frames: several takes (build, lighting, wear), both cameras, mid-take")
+
+    doc.heading("Accuracy on unseen trajectories (test split)")
+    metrics, baselines = summary["metrics"], summary["baselines"]
+    doc.table(["model", "MSE x (mm²)", "MSE y", "MSE z", "MSE sum", "mean error (mm)", "median", "p95"],
+              _error_rows(metrics, baselines))
+    model_mse = sum(metrics["mse_mm2"].values())
+    if "mean" in baselines:
+        ratio = sum(baselines["mean"]["mse_mm2"].values()) / max(model_mse, 1e-12)
+        doc.paragraph(f"SimpleCNN's Euclidean MSE is {ratio:.1f}x lower than predicting the training mean.")
+    for png in sorted((out / "run" / "plots").glob("*.png")):
+        doc.image(png.relative_to(out), png.stem.replace("_", " "))
+
+    doc.heading("Live estimator")
+    lv = summary["live"]
+    doc.paragraph(
+        f"`tipsense run` with the exported ONNX model over trajectory {lv['trajectory']} (camera cam0): "
+        f"{lv.get('frames', '?')} frames, {lv.get('dropped', 0)} dropped, mean error against the "
+        f"simulator's truth {lv['euclid_mm_mean']:.2f} mm (p95 {lv['euclid_mm_p95']:.2f} mm) after the sync flash."
+    )
+    doc.image(_live_plot(live, plots / "live_tracking.png").relative_to(out), "Live estimate vs truth")
+    doc.image(video.relative_to(out), "Annotated video: camera frame beside true (solid) and predicted (dashed) position")
+
+    doc.heading("Latency per stage (one frame at a time)")
+    rows = []
+    for r in summary["bench"]["results"]:
+        p = r["p50_ms"]
+        rows.append([r["model"], r["backend"], r["threads"], p["decode"], p["preprocess"], p["inference"], p["total"], r["fps"]])
+    doc.table(["model", "backend", "threads", "decode ms", "preprocess ms", "inference ms", "total ms", "frames/s"], rows)
+
+    doc.heading("Time taken")
+    doc.table(["stage", "seconds"], [[k, round(v, 1)] for k, v in summary["timings_s"].items()])
+    doc.paragraph("Rerun with a bigger study: `tipsense demo --out DIR --trajectories 20 --seconds 30`.")
+    return doc.write(out)
