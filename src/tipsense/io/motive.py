@@ -141,7 +141,7 @@ def read_motive(path: str | Path) -> MotiveTake:
     head_rows = _rows(lines[1 : header_at + 1])
     colnames = head_rows[-1]
     labelled = {}  # Type / Name / ID / Parent rows, by their label cell
-    kind_row = None
+    unlabelled = []
     for r in head_rows[:-1]:
         if not any(r):
             continue
@@ -149,12 +149,18 @@ def read_motive(path: str | Path) -> MotiveTake:
         if label in ("Type", "Name", "ID", "Parent"):
             labelled[label] = r
         else:
-            kind_row = r  # the unlabelled row of data kinds: Rotation / Position / Marker Quality ...
+            unlabelled.append(r)
+    # The data-kind row (Rotation / Position / ...) never has a label. Old exports left the
+    # others unlabelled too (",,Rigid Body,..."): then they come in the order Type, Name, ID, Parent.
+    kind_row = unlabelled.pop() if unlabelled else None
+    for label in ("Type", "Name", "ID", "Parent"):
+        if label not in labelled and unlabelled:
+            labelled[label] = unlabelled.pop(0)
     if "Type" not in labelled or "Name" not in labelled or kind_row is None:
-        raise InputError(path, "Motive header incomplete: need the Type, Name and data-kind rows", line=header_at)
+        raise InputError(path, "Motive header incomplete: need the Type, Name and data-kind rows above 'Frame'", line=header_at + 1)
 
     type_row, name_row = labelled["Type"], labelled["Name"]
-    type_label_at = type_row.index("Type")
+    type_label_at = type_row.index("Type") if "Type" in type_row[:4] else 1
     width = max(len(colnames), len(type_row), len(name_row), len(kind_row))
 
     def cell(row, j):
