@@ -2,8 +2,100 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import typer
 
 from .common import app, parse_size, print_json, user_errors  # noqa: F401
+
+
+@app.command()
+@user_errors
+def export(
+    run: Path = typer.Argument(..., help="Model folder (model.json + model.safetensors) written by `tipsense train`."),
+    onnx: Path = typer.Option(..., "--onnx", help="Output .onnx file (written atomically; replaced if present)."),
+):
+    """Export a trained model to ONNX (opset 13, static 1x3xHxW float input in 0..255, output mm)."""
+    from ..export import export_onnx, metadata_props
+    from ..models import read_model_meta
+
+    path = export_onnx(run, onnx)
+    props = metadata_props(read_model_meta(run))
+    typer.echo(f"wrote {path}")
+    typer.echo(f"  input : {props['tipsense.input']}")
+    typer.echo(f"  resize: {props['tipsense.resize']} from the camera frame; output {props['tipsense.output']} mm")
+
+
+@app.command("run")
+@user_errors
+def run_cmd(
+    model: Path = typer.Option(..., "--model", help="Model folder or exported .onnx file."),
+    source: str = typer.Option(
+        ..., "--source", help="Video file, V4L2 device (/dev/videoN) or GStreamer pipeline (contains '!')."
+    ),
+    out: list[str] = typer.Option(
+        ["-"], "--out", help="'-' (JSON lines on stdout), FILE (.csv, else JSON lines) or udp://HOST:PORT; repeatable."
+    ),
+    fast: bool = typer.Option(False, "--fast", help="Files only: estimate every frame as fast as possible (no pacing, no drops)."),
+    backend: str = typer.Option(None, "--backend", help="torch or onnxruntime (default: torch for a folder, onnxruntime for .onnx)."),
+    threads: int = typer.Option(None, "--threads", help="Inference threads (default: the library's choice)."),
+    filter: str = typer.Option("none", "--filter", help="Temporal filter on the positions: none, one-euro or kalman."),
+    ros2: str = typer.Option(None, "--ros2", help="Also publish geometry_msgs/PointStamped (m) on this ROS 2 topic."),
+    size: str = typer.Option(None, "--size", help="V4L2 only: capture size WxH to ask the camera for."),
+    reopen_s: float = typer.Option(10.0, "--reopen-s", help="Live cameras: how long to keep reopening a lost camera, s."),
+    max_frames: int = typer.Option(None, "--max-frames", help="Stop after this many estimated frames."),
+):
+    """Stream tip positions from a camera or video: one JSON object per frame (t, frame, x, y, z, latency_ms)."""
+    from ..errors import TipsenseError
+    from ..live import run_live
+    from ..postprocess import make_filter
+
+    try:
+        step = make_filter(filter)
+    except ValueError as e:
+        raise TipsenseError(str(e)) from None
+    stats = run_live(
+        model,
+        source,
+        out=out,
+        fast=fast,
+        backend=backend,
+        threads=threads,
+        postprocess=[step] if step else [],
+        ros2=ros2,
+        reopen_s=reopen_s,
+        max_frames=max_frames,
+        size=parse_size(size) if size else None,
+    )
+    # Stats go to stderr: stdout carries only the per-frame records.
+    typer.echo(json.dumps({"stats": stats}), err=True)
+
+
+@app.command()
+@user_errors
+def bench(
+    model: list[str] = typer.Option(
+        None, "--model", help="Architecture name (random weights) or model folder / .onnx; repeatable. Default: the three seed architectures."
+    ),
+    backend: list[str] = typer.Option(None, "--backend", help="torch, onnxruntime; repeatable. Default: both."),
+    threads: list[int] = typer.Option(None, "--threads", help="Thread counts; repeatable. Default: 1..number of cores."),
+    frames: int = typer.Option(200, "--frames", help="Frames timed per configuration, after the first call."),
+    device: list[str] = typer.Option(None, "--device", help="cpu, cuda; repeatable. Default: cpu, plus cuda when present."),
+    as_json: bool = typer.Option(False, "--json", help="Print only the JSON object (still on the last line)."),
+):
+    """Per-stage latency (decode H.264, resize + normalise, inference, total) per model, backend, threads."""
+    from ..bench import format_table, run_bench
+
+    result = run_bench(
+        models=model or None,
+        backends=backend or None,
+        threads=threads or None,
+        n_frames=frames,
+        devices=device or None,
+        progress=not as_json,
+    )
+    if not as_json:
+        for line in format_table(result):
+            typer.echo(line)
+    print_json(result)
