@@ -1,0 +1,544 @@
+"""Build a dataset folder (docs/formats.md) from raw sessions: decode every frame once into the
+image cache, sync the clocks, clean and resample the mocap, and write table, labels and videos.
+
+Everything goes into a temporary sibling of the output (tipsense.fsutil.atomic_dir), so a
+failure never leaves a partial dataset, and an existing output folder is refused up front.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import __version__
+from ..errors import InputError, OutputExistsError, TipsenseError
+from ..fsutil import atomic_dir
+from ..preprocess import RESIZE_NAME, resize_frame
+from . import clean, sync
+
+SCHEMA = "tipsense.dataset/1"
+LABEL_COLUMNS = ["frame_index", "t", "x", "y", "z", "qx", "qy", "qz", "qw", "valid"]
+REASONS = ("gap", "flash", "outside")
+
+
+# ---------------------------------------------------------------------------------------------
+# Sessions in
+
+
+def expand_sessions(paths: list[Path]) -> list[Path]:
+    """Session folders from the arguments; a study folder (no video, session subfolders) counts
+    as its sessions, in sorted order."""
+    out: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if not p.is_dir():
+            raise InputError(p, "session folder not found")
+        if _looks_like_session(p):
+            out.append(p)
+            continue
+        subs = sorted(q for q in p.iterdir() if q.is_dir() and _looks_like_session(q))
+        if not subs:
+            raise InputError(p, "neither a session (camera video + mocap.csv) nor a study folder holding sessions")
+        out.extend(subs)
+    if not out:
+        raise TipsenseError("no session given")
+    return out
+
+
+def _looks_like_session(p: Path) -> bool:
+    if (p / "session.json").is_file():
+        return True
+    return any(q.is_file() and q.name.lower().startswith("cam") for q in p.iterdir()) or (p / "mocap.csv").is_file()
+
+
+def _unique_ids(folders: list[Path]) -> list[str]:
+    """Trajectory ids: the session folder names, with -2, -3, ... added to repeated names."""
+    used: set[str] = set()
+    ids = []
+    for f in folders:
+        name = f.resolve().name
+        sid, k = name, 1
+        while sid in used:
+            k += 1
+            sid = f"{name}-{k}"
+        used.add(sid)
+        ids.append(sid)
+    return ids
+
+
+@dataclass
+class LoadedSession:
+    id: str
+    session: object  # tipsense.io.session.Session
+    take: object  # tipsense.io.motive.MotiveTake
+    tip: pd.DataFrame
+    base: pd.DataFrame | None
+    servo: pd.DataFrame | None
+    tip_name: str
+    base_name: str
+    cams: dict = field(default_factory=dict)  # name -> (source, frame_count)
+
+
+def _load(folder: Path, sid: str, tip: str, base: str) -> LoadedSession:
+    from ..io.motive import read_motive
+    from ..io.servo import read_servo
+    from ..io.session import load_session
+    from ..io.video import open_video
+
+    s = load_session(folder)
+    take = read_motive(s.mocap_file)
+    # An explicit --tip/--base beats session.json; the defaults defer to it.
+    tip_name = tip if tip != "tip" else s.tip
+    base_name = base if base != "base" else s.base
+    tip_df = take.body(tip_name)
+    base_df = take.rigid_bodies.get(base_name)
+    if base_df is None and s.base_pose is None:
+        have = ", ".join(repr(n) for n in take.rigid_bodies) or "none"
+        raise InputError(
+            s.mocap_file,
+            f"no rigid body named {base_name!r} for the base (rigid bodies in this take: {have}); "
+            f"name it with --base or give mocap.base_pose in session.json",
+        )
+    t = tip_df["t"].to_numpy()
+    if t.size < 10:
+        raise InputError(s.mocap_file, f"only {t.size} mocap samples; too short to prepare", line=None)
+    tracked = np.isfinite(tip_df[["x", "y", "z"]].to_numpy()).all(axis=1)
+    if not tracked.any():
+        raise InputError(s.mocap_file, f"rigid body {tip_name!r} is never tracked")
+    servo = read_servo(s.servo_file) if s.servo_file is not None else None
+    cams = {}
+    for cam, src in sorted(s.cameras.items()):
+        with open_video(src.video, src.pts) as v:
+            n = v.frame_count
+            if not n:
+                n = len(open_video(src.video, src.pts).timestamps())
+            if v.width < 16 or v.height < 16:
+                raise InputError(src.video, f"frame size {v.width}x{v.height} too small")
+        cams[cam] = (src, int(n))
+    return LoadedSession(id=sid, session=s, take=take, tip=tip_df, base=base_df, servo=servo, tip_name=tip_name, base_name=base_name, cams=cams)
+
+
+# ---------------------------------------------------------------------------------------------
+# One camera stream: decode once into the cache, keep what sync needs
+
+
+@dataclass
+class Stream:
+    camera: str
+    t: np.ndarray
+    levels: np.ndarray  # mean grey level per frame
+    thumbs: np.ndarray  # (N, h, w) float32 grey, every k-th real pixel (no averaging)
+    cache_start: int
+    width: int
+    height: int
+    fps: float
+    exposure_s: float
+
+
+def _decode(src, images, start: int, expected: int, size, progress_cb, threads) -> Stream:
+    from ..io.video import open_video
+
+    v = open_video(src.video, src.pts, threads=threads)
+    w, h = v.width, v.height
+    stride = max(1, w // 64)
+    times = np.empty(expected)
+    levels = np.empty(expected)
+    thumbs = None
+    n = 0
+    for i, t, rgb in v:
+        if i >= expected:
+            raise InputError(src.video, f"video holds more frames than its header says ({expected})", frame=i)
+        if rgb.shape[:2] != (h, w):
+            raise InputError(src.video, f"frame size changes to {rgb.shape[1]}x{rgb.shape[0]}", frame=i)
+        images[start + i] = resize_frame(rgb, size)
+        g = rgb[::stride, ::stride].mean(axis=2, dtype=np.float32)
+        if thumbs is None:
+            thumbs = np.empty((expected, *g.shape), dtype=np.float32)
+        thumbs[i] = g
+        levels[i] = g.mean()
+        times[i] = t
+        n += 1
+        progress_cb(1)
+    if n != expected:
+        raise InputError(src.video, f"video ends early: {n} of {expected} frames decoded (truncated?)", frame=n)
+    dt = np.diff(times)
+    if (dt <= 0).any():
+        k = int(np.flatnonzero(dt <= 0)[0]) + 1
+        raise InputError(src.video, f"frame timestamps do not increase ({times[k - 1]:.6f} then {times[k]:.6f} s)", frame=k)
+    period = float(np.median(dt)) if dt.size else 1.0 / 30
+    exposure = float(src.exposure_s) if src.exposure_s else period
+    return Stream(camera="", t=times, levels=levels, thumbs=thumbs, cache_start=start, width=w, height=h, fps=1.0 / period, exposure_s=exposure)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sync
+
+
+def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offset: float | None) -> dict:
+    """Clock offset per session: flash edges in both streams, then the pose/image refinement."""
+    mfile = str(ls.session.mocap_file)
+    t_m = ls.tip["t"].to_numpy()
+    tip_untracked = ~np.isfinite(ls.tip[["x", "y", "z"]].to_numpy()).all(axis=1)
+    base_untracked = None if ls.base is None else ~np.isfinite(ls.base[["x", "y", "z"]].to_numpy()).all(axis=1)
+    rate = 1.0 / float(np.median(np.diff(t_m)))
+    cam_flash: dict[str, sync.CameraFlash] = {}
+    mocap_flash = None
+    errors = []
+    for cam, st in streams.items():
+        try:
+            cam_flash[cam] = sync.find_camera_flash(st.levels, st.t, st.thumbs, st.exposure_s, where=str(ls.session.cameras[cam].video))
+        except InputError as e:
+            errors.append(e)
+    try:
+        mocap_flash = sync.find_mocap_flash(t_m, tip_untracked, base_untracked, where=mfile)
+    except InputError as e:
+        errors.append(e)
+    result: dict = {
+        "camera_flash_off_s": {c: f.off_s for c, f in cam_flash.items()},
+        "camera_flash_on_s": {c: f.on_s for c, f in cam_flash.items()},
+        "flash_drop_ratio": {c: f.drop_ratio for c, f in cam_flash.items()},
+        "mocap_flash_off_s": None if mocap_flash is None else mocap_flash.off_s,
+        "mocap_blackout_s": None if mocap_flash is None else [mocap_flash.start_s, mocap_flash.first_tracked_s],
+        "mocap_blackout_ratio": None if mocap_flash is None else mocap_flash.ratio,
+        "mocap_rate_hz": rate,
+    }
+    if offset is not None:
+        result.update(mocap_to_host_s=float(offset), method="given", confidence=1.0)
+        return result
+    if errors:
+        raise errors[0]
+    # Both cameras share the host clock: average their (sub-frame) flash ends.
+    t_cam_off = float(np.mean([f.off_s for f in cam_flash.values()]))
+    flash_offset = t_cam_off - mocap_flash.off_s
+    half = 0.5 * (mocap_flash.first_tracked_s - mocap_flash.last_untracked_s)
+    result["flash_offset_s"] = flash_offset
+    # Refine within one mocap period either side; the flash alone is only good to +-half a period.
+    feats, times = [], []
+    window = 1.0 / rate
+    for cam, st in streams.items():
+        f = cam_flash[cam]
+        usable = (st.t > f.off_s + 2 * st.exposure_s) | (st.t + st.exposure_s < f.on_s - st.exposure_s)
+        if usable.sum() < 30:
+            continue
+        feats.append(sync.image_features(st.thumbs[usable]))
+        times.append(st.t[usable])
+    ref = sync.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
+    ratio = min(f.drop_ratio for f in cam_flash.values())
+    flash_conf = float(1.0 - 1.0 / ratio) if np.isfinite(ratio) else 1.0
+    if ref is not None and ref.sharpness > 0.02:
+        result.update(
+            mocap_to_host_s=ref.offset_s,
+            method="flash+refine",
+            refine_shift_s=ref.offset_s - flash_offset,
+            refine_sharpness=ref.sharpness,
+            refine_frames=ref.n_frames,
+            confidence=flash_conf * float(ref.sharpness / (1.0 + ref.sharpness)),
+        )
+    else:
+        # Too little motion to refine: the flash estimate stands, good to about +-half a period.
+        result.update(
+            mocap_to_host_s=flash_offset,
+            method="flash",
+            refine_sharpness=None if ref is None else ref.sharpness,
+            uncertainty_s=half,
+            confidence=flash_conf * 0.5,
+        )
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Labels
+
+
+def _tip_in_base(ls: LoadedSession):
+    """Tip pose in B at every mocap sample (single dropouts filled), and the base pose used."""
+    tip_p = ls.tip[["x", "y", "z"]].to_numpy()
+    tip_q = ls.tip[["qx", "qy", "qz", "qw"]].to_numpy()
+    tip_p, tip_q, filled = clean.fill_single_gaps(tip_p, tip_q)
+    base_q = None
+    if ls.base is not None:
+        bp = ls.base[["x", "y", "z"]].to_numpy()
+        bq = ls.base[["qx", "qy", "qz", "qw"]].to_numpy()
+        bp, bq, _ = clean.fill_single_gaps(bp, bq)
+        if not np.isfinite(bp).all(axis=1).any():
+            raise InputError(ls.session.mocap_file, "the base rigid body is never tracked")
+        base = clean.base_pose_from_body(bp, bq)
+        base_q = bq
+    else:
+        bp = ls.session.base_pose
+        base = clean.base_pose_fixed(bp["p"], bp["q"])
+    p_B, q_B = clean.to_base_frame(tip_p, tip_q, base, base_q)
+    return p_B, q_B, base, filled
+
+
+def _labels(ls, st: Stream, segments, t_m, sync_res, blackout) -> pd.DataFrame:
+    off = sync_res["mocap_to_host_s"]
+    tf = st.t - off
+    p, q, inside = clean.resample(tf, segments)
+    tol = clean.SUBSAMPLE / (2.0 * sync_res["mocap_rate_hz"])
+    near = clean.nearest_distance(tf, segments) <= tol + 1e-9
+    reason = np.full(st.t.size, "", dtype=object)
+    reason[~(inside & near)] = "gap"
+    reason[(tf < t_m[0]) | (tf > t_m[-1])] = "outside"
+    flash = np.zeros(st.t.size, dtype=bool)
+    if blackout is not None:
+        flash |= (tf > blackout[0]) & (tf < blackout[1])
+    on = sync_res["camera_flash_on_s"].get(st.camera)
+    offc = sync_res["camera_flash_off_s"].get(st.camera)
+    if on is not None:
+        # Any frame whose exposure saw the flash at all.
+        flash |= (st.t + st.exposure_s > on) & (st.t < offc)
+    reason[flash] = "flash"
+    valid = reason == ""
+    p[~valid] = np.nan
+    q[~valid] = np.nan
+    df = pd.DataFrame(
+        {
+            "trajectory": ls.id,
+            "session": ls.session.name,
+            "camera": st.camera,
+            "frame_index": np.arange(st.t.size, dtype=np.int64),
+            "t": st.t,
+            "x": p[:, 0],
+            "y": p[:, 1],
+            "z": p[:, 2],
+            "qx": q[:, 0],
+            "qy": q[:, 1],
+            "qz": q[:, 2],
+            "qw": q[:, 3],
+        }
+    )
+    if ls.servo is not None:
+        s = ls.servo
+        ts = s["t"].to_numpy()
+        sv = np.interp(st.t, ts, s["present_deg"].to_numpy())
+        sv[(st.t < ts[0]) | (st.t > ts[-1])] = np.nan
+        df["servo_deg"] = sv
+    df["valid"] = valid
+    df["invalid_reason"] = reason.astype(str)
+    df["cache_index"] = np.arange(st.t.size, dtype=np.int64) + st.cache_start
+    return df
+
+
+def _blackout_interval(t_m: np.ndarray, tip_B: np.ndarray, run) -> tuple[float, float] | None:
+    """The blackout as a gap on the mocap clock: from the last tracked sample before it to the
+    first tracked one after."""
+    if run is None:
+        return None
+    a, b = run
+    return (float(t_m[a - 1]) if a > 0 else -np.inf, float(t_m[b]) if b < t_m.size else np.inf)
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs
+
+
+def remux(src, dst: Path, times: np.ndarray) -> None:
+    """Copy the camera's H.264 stream into an MP4 without re-encoding (raw .h264 gets its pts
+    from the timecode file)."""
+    import av
+    from fractions import Fraction
+
+    raw = Path(src.video).suffix.lower() in {".h264", ".264", ".avc"}
+    with av.open(str(src.video), format="h264" if raw else None) as inp, av.open(
+        str(dst), "w", format="mp4", options={"fflags": "+bitexact"}
+    ) as out:
+        s_in = inp.streams.video[0]
+        s_out = out.add_stream_from_template(s_in)
+        if raw:
+            tb = Fraction(1, 90000)
+            s_out.time_base = tb
+        i = 0
+        for pkt in inp.demux(s_in):
+            if pkt.size == 0:
+                continue
+            if raw:
+                if i >= times.size:
+                    break
+                pkt.pts = pkt.dts = int(round(times[i] / tb))
+                pkt.time_base = tb
+                i += 1
+            elif pkt.dts is None:
+                continue
+            pkt.stream = s_out
+            out.mux(pkt)
+
+
+def _write_csv(path: Path, df: pd.DataFrame) -> None:
+    d = df[LABEL_COLUMNS].copy()
+    d["valid"] = d["valid"].astype(int)
+    d.to_csv(path, index=False, float_format="%.6f", lineterminator="\n")
+
+
+def prepare_dataset(
+    sessions: list[Path],
+    out: Path,
+    *,
+    tip: str = "tip",
+    base: str = "base",
+    offset: float | None = None,
+    size: tuple[int, int] = (224, 224),
+    progress: bool = True,
+    threads: int | None = None,
+) -> dict:
+    """Raw sessions (or study folders) -> one dataset folder at ``out``; returns the summary.
+
+    ``offset`` (s, t_host = t_mocap + offset) replaces flash sync for every session;
+    ``size`` is the cache's (width, height); ``threads`` the decoder threads (None: automatic).
+    """
+    from numpy.lib.format import open_memmap
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    out = Path(out)
+    if out.exists():
+        raise OutputExistsError(out)
+    folders = expand_sessions([Path(p) for p in sessions])
+    ids = _unique_ids(folders)
+    loaded = [_load(f, sid, tip, base) for f, sid in zip(folders, ids)]
+    loaded.sort(key=lambda ls: ls.id)  # rows sorted by trajectory, so the cache is too
+    total = sum(n for ls in loaded for _, n in ls.cams.values())
+    w, h = size
+    console = Console(stderr=True)
+    bar = Progress(
+        TextColumn("[bold]prepare[/] {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=not progress or not console.is_terminal,
+        transient=True,
+    )
+    tables, info_sessions = [], {}
+    src_size = None
+    fps_all = []
+    with atomic_dir(out) as tmp:
+        (tmp / "meta").mkdir()
+        (tmp / "cache").mkdir()
+        images = open_memmap(tmp / "cache" / "images.npy", mode="w+", dtype=np.uint8, shape=(total, h, w, 3))
+        cursor = 0
+        with bar:
+            task = bar.add_task("", total=total)
+            for ls in loaded:
+                bar.update(task, description=ls.id)
+                streams = {}
+                for cam, (src, n) in ls.cams.items():
+                    st = _decode(src, images, cursor, n, (w, h), lambda k: bar.advance(task, k), threads)
+                    st.camera = cam
+                    streams[cam] = st
+                    cursor += n
+                    src_size = src_size or (st.width, st.height)
+                    fps_all.append(st.fps)
+                tip_B, q_B, base_pose, filled = _tip_in_base(ls)
+                t_m = ls.tip["t"].to_numpy()
+                sres = _sync(ls, streams, tip_B, offset)
+                segments = clean.smooth_segments(t_m, tip_B, q_B)
+                run = None
+                if sres.get("mocap_blackout_s") is not None:
+                    a = int(np.searchsorted(t_m, sres["mocap_blackout_s"][0]))
+                    b = int(np.searchsorted(t_m, sres["mocap_blackout_s"][1]))
+                    run = (a, b)
+                blackout = _blackout_interval(t_m, tip_B, run)
+                tdir = tmp / "trajectories" / ls.id
+                tdir.mkdir(parents=True)
+                frames = []
+                for cam, st in streams.items():
+                    df = _labels(ls, st, segments, t_m, sres, blackout)
+                    frames.append(df)
+                    remux(ls.session.cameras[cam], tdir / f"{cam}.mp4", st.t)
+                    first = cam == sorted(streams)[0]
+                    _write_csv(tdir / (f"{ls.id}.csv" if first else f"{ls.id}_{cam}.csv"), df)
+                tables.extend(frames)
+                counts = pd.concat(frames)["invalid_reason"].value_counts().to_dict()
+                info_sessions[ls.id] = {
+                    "path": str(Path(ls.session.path).resolve()),
+                    "trajectory": ls.id,
+                    "sync": _jsonable(sres),
+                    "mocap": {
+                        "file": str(ls.session.mocap_file.name),
+                        "units": ls.take.meta.get("length_units"),
+                        "export_rate_hz": ls.take.meta.get("export_rate_hz"),
+                        "tip": ls.tip_name,
+                        "base_body": ls.base_name if ls.base is not None else None,
+                        "single_samples_filled": int(filled),
+                        "base": {
+                            "source": base_pose.source,
+                            "spread_mm": base_pose.spread_mm,
+                            "spread_deg": base_pose.spread_deg,
+                        },
+                    },
+                    "cameras": {c: {"frames": int(s.t.size), "fps": s.fps, "exposure_s": s.exposure_s, "width": s.width, "height": s.height} for c, s in streams.items()},
+                    "frames": {"total": int(sum(len(f) for f in frames)), "valid": int(sum(f["valid"].sum() for f in frames)), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
+                    "finger": ls.session.finger,
+                }
+        images.flush()
+        del images
+        table = pd.concat(tables, ignore_index=True)
+        if not any(ls.servo is not None for ls in loaded) and "servo_deg" in table:
+            table = table.drop(columns="servo_deg")
+        cols = ["trajectory", "session", "camera", "frame_index", "t", "x", "y", "z", "qx", "qy", "qz", "qw"]
+        cols += ["servo_deg"] if "servo_deg" in table else []
+        cols += ["valid", "invalid_reason", "cache_index"]
+        table = table[cols].sort_values(["trajectory", "camera", "frame_index"], kind="stable").reset_index(drop=True)
+        if not (table["cache_index"].to_numpy() == np.arange(len(table))).all():
+            raise AssertionError("cache order does not follow the table order")
+        table.to_parquet(tmp / "frames.parquet", index=False)
+        fingerprint = hashlib.sha256((tmp / "frames.parquet").read_bytes()).hexdigest()
+        counts = table["invalid_reason"].value_counts().to_dict()
+        info = {
+            "schema": SCHEMA,
+            "created_by": f"tipsense {__version__}",
+            "fps": float(np.median(fps_all)),
+            "cameras": sorted({c for ls in loaded for c in ls.cams}),
+            "image_size": {"width": w, "height": h, "resize": RESIZE_NAME},
+            "source_size": {"width": src_size[0], "height": src_size[1]},
+            "units": {"position": "mm", "time": "s", "servo": "deg"},
+            "frames": {"total": int(len(table)), "valid": int(table["valid"].sum()), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
+            "trajectories": [ls.id for ls in loaded],
+            "sessions": info_sessions,
+            "processing": {
+                "smoothing": {"kind": "gaussian", "kernel": 2 * clean.SMOOTH_RADIUS + 1, "sigma": clean.SMOOTH_SIGMA},
+                "subsample": clean.SUBSAMPLE,
+                "label_tolerance_s": clean.SUBSAMPLE / (2.0 * float(np.median([s["sync"]["mocap_rate_hz"] for s in info_sessions.values()]))),
+                "fill": "single missing samples: linear (position), SLERP (orientation)",
+            },
+            "fingerprint": fingerprint,
+        }
+        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    return _summary(out, info)
+
+
+def _jsonable(d):
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
+    if isinstance(d, (np.floating, float)):
+        v = float(d)
+        return v if np.isfinite(v) else None
+    if isinstance(d, np.integer):
+        return int(d)
+    return d
+
+
+def _summary(out: Path, info: dict) -> dict:
+    return {
+        "dataset": str(out),
+        "frames": info["frames"],
+        "trajectories": info["trajectories"],
+        "sessions": {
+            sid: {
+                "mocap_to_host_s": s["sync"]["mocap_to_host_s"],
+                "method": s["sync"]["method"],
+                "confidence": s["sync"]["confidence"],
+                "frames": s["frames"],
+            }
+            for sid, s in info["sessions"].items()
+        },
+    }

@@ -1,0 +1,341 @@
+"""Clock sync from the flood-light flash (seed 3.2.1): where it ends in each camera stream and in
+the mocap stream, and a refinement of the mocap-to-host offset from how well pose explains images.
+
+All functions are pure numpy on per-frame arrays so they can be tested on synthetic data; the
+dataset builder feeds them what it measured while decoding.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+
+# A flash must stand out: its drop at least this many times the largest other drop, else the
+# stream holds two candidates of similar strength and we refuse to guess.
+MIN_DROP_RATIO = 2.0
+# ... and at least this many robust standard deviations of ordinary frame-to-frame change.
+MIN_DROP_SIGMAS = 8.0
+# A pixel at or above this (0-255) may be clipped; it carries no information about exposure.
+CLIP_LEVEL = 250.0
+# The mocap blackout must last at least this long to be the flood light, and the longest run of
+# untracked samples must be this many times longer than any other run near the start.
+MIN_BLACKOUT_S = 0.2
+MIN_BLACKOUT_RATIO = 2.0
+OFFSET_HINT = "give the clock offset by hand with --offset SECONDS (t_host = t_mocap + offset)"
+
+
+@dataclass
+class CameraFlash:
+    """Where the flash sits in one camera stream (host clock, s)."""
+
+    off_s: float  # the light went off here (refined below one frame period)
+    on_s: float  # the light came on here
+    drop_frame: int  # the drop is between this frame and the next
+    drop_ratio: float  # flash drop / largest other drop (confidence)
+    fractions: dict = field(default_factory=dict)  # frame index -> lit fraction, around the edges
+
+
+@dataclass
+class MocapFlash:
+    """Where the tracking blackout ends in the mocap stream (mocap clock, s)."""
+
+    last_untracked_s: float
+    first_tracked_s: float
+    start_s: float  # first untracked sample of the blackout
+    run: tuple[int, int]  # sample indices [start, stop) of the blackout
+    ratio: float  # blackout length / longest other run near the start
+
+    @property
+    def off_s(self) -> float:
+        # The light went off somewhere between these two samples; the midpoint is unbiased.
+        return 0.5 * (self.last_untracked_s + self.first_tracked_s)
+
+
+def _robust_sigma(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(x - np.median(x))))
+
+
+def lit_fraction(thumb: np.ndarray, bright: np.ndarray, dark: np.ndarray) -> float:
+    """Fraction of a frame's exposure the flash was on, from its pixels against a bright and a
+    dark reference, using only pixels that clip in neither reference.
+
+    With the flash on for a fraction f of the exposure, an unclipped pixel reads
+    f*bright + (1-f)*dark; pixels clipped in the bright reference would bias f toward 1 (the
+    whole saturated image looks 'fully lit' at any f), so they are left out.
+    """
+    b = bright.astype(np.float64).ravel()
+    d = dark.astype(np.float64).ravel()
+    p = thumb.astype(np.float64).ravel()
+    use = (b < CLIP_LEVEL) & (d < CLIP_LEVEL) & (np.abs(b - d) > 2.0)
+    if use.sum() < 16:
+        # Everything saturates: fall back to the clip-aware count of bright pixels.
+        use = np.abs(b - d) > 2.0
+        if not use.any():
+            return float("nan")
+        thr = 0.5 * (b + d)
+        return float(np.mean(p[use] > thr[use]))
+    db = b[use] - d[use]
+    return float(np.clip(np.dot(p[use] - d[use], db) / np.dot(db, db), 0.0, 1.0))
+
+
+def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float, *, falling: bool) -> float:
+    """The edge time that best explains the lit fractions of the frames around it.
+
+    A frame exposed over [t, t+E] sees the light for clip((t_off - t)/E, 0, 1) of its exposure
+    (falling edge) or clip((t + E - t_on)/E, 0, 1) (rising edge). We search the edge on a fine
+    grid; where the fit is flat (the edge fell between two exposures) we take the middle of the
+    flat stretch.
+    """
+    lo, hi = float(t.min()) - exposure_s, float(t.max()) + 2 * exposure_s
+    grid = np.linspace(lo, hi, 4001)
+    if falling:
+        pred = np.clip((grid[:, None] - t[None, :]) / exposure_s, 0.0, 1.0)
+    else:
+        pred = np.clip((t[None, :] + exposure_s - grid[:, None]) / exposure_s, 0.0, 1.0)
+    err = np.nansum((pred - frac[None, :]) ** 2, axis=1)
+    best = np.flatnonzero(err <= err.min() + 1e-12 + 1e-6 * err.min())
+    return float(0.5 * (grid[best[0]] + grid[best[-1]]))
+
+
+def find_camera_flash(
+    levels: np.ndarray,
+    t: np.ndarray,
+    thumbs: np.ndarray,
+    exposure_s: float,
+    *,
+    where: str,
+) -> CameraFlash:
+    """Find the flash end (largest drop in mean intensity) and its start in one camera stream.
+
+    ``levels`` is the mean intensity per frame, ``t`` each frame's exposure start (host s),
+    ``thumbs`` small grey images of real pixels (no averaging, so clipping stays visible).
+    """
+    levels = np.asarray(levels, dtype=np.float64)
+    n = levels.size
+    if n < 8:
+        raise InputError(where, f"only {n} frames; too short to find the sync flash. {OFFSET_HINT}")
+    diff = np.diff(levels)
+    drops = -diff
+    i = int(np.argmax(drops))
+    best = drops[i]
+    # The partly lit frame splits the drop over two steps, so the neighbours of the largest drop
+    # belong to the same event.
+    others = drops.copy()
+    others[max(0, i - 1) : i + 2] = -np.inf
+    second = float(max(others.max(), 0.0)) if n > 4 else 0.0
+    sigma = _robust_sigma(diff)
+    if best <= 0 or best < MIN_DROP_SIGMAS * max(sigma, 0.5):
+        raise InputError(
+            where,
+            f"no sync flash found: the largest drop in mean intensity ({best:.1f} at frame {i + 1}) "
+            f"does not stand out from ordinary frame-to-frame change (robust sigma {sigma:.2f}). {OFFSET_HINT}",
+            frame=i + 1,
+        )
+    ratio = best / second if second > 0 else float("inf")
+    if ratio < MIN_DROP_RATIO:
+        j = int(np.argmax(others))
+        raise InputError(
+            where,
+            f"ambiguous sync flash: two intensity drops of similar strength, at frames {i + 1} "
+            f"({best:.1f}) and {j + 1} ({second:.1f}). {OFFSET_HINT}",
+            frame=i + 1,
+        )
+
+    # Reference levels: the median of a few surely-bright frames before the drop and surely-dark
+    # frames after it (frames i and i+1 may be partly lit).
+    b_idx = np.arange(max(0, i - 3), i)
+    d_idx = np.arange(i + 2, min(n, i + 5))
+    if b_idx.size == 0 or d_idx.size == 0:
+        raise InputError(where, f"the sync flash is at the very edge of the video. {OFFSET_HINT}", frame=i)
+    bright = np.median(thumbs[b_idx], axis=0)
+    dark = np.median(thumbs[d_idx], axis=0)
+    cand = np.array([i, i + 1])
+    frac = np.array([lit_fraction(thumbs[k], bright, dark) for k in cand])
+    off = _fit_edge(t[cand], frac, exposure_s, falling=True)
+    fractions = {int(k): float(f) for k, f in zip(cand, frac)}
+
+    # Flash start: the largest rise before the drop, refined the same way.
+    scale = levels[b_idx].mean() - levels[d_idx].mean()
+    before = diff[:i]
+    if before.size == 0 or before.max() <= 0.3 * scale:
+        # Recording started with the light on.
+        on = float(t[0])
+    else:
+        r = int(np.argmax(before))
+        b2 = np.arange(r + 2, min(i, r + 5))
+        d2 = np.arange(max(0, r - 3), r)
+        if b2.size and d2.size:
+            bright2 = np.median(thumbs[b2], axis=0)
+            dark2 = np.median(thumbs[d2], axis=0)
+            cand2 = np.array([r, r + 1])
+            frac2 = np.array([lit_fraction(thumbs[k], bright2, dark2) for k in cand2])
+            on = _fit_edge(t[cand2], frac2, exposure_s, falling=False)
+            fractions.update({int(k): float(f) for k, f in zip(cand2, frac2)})
+        else:
+            on = float(t[r + 1])
+    return CameraFlash(off_s=off, on_s=min(on, off), drop_frame=i, drop_ratio=float(ratio), fractions=fractions)
+
+
+def runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) index pairs of the runs of True in a boolean array."""
+    m = np.concatenate([[False], np.asarray(mask, dtype=bool), [False]])
+    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def find_mocap_flash(
+    t: np.ndarray,
+    tip_untracked: np.ndarray,
+    base_untracked: np.ndarray | None = None,
+    *,
+    where: str,
+    line_of=None,
+) -> MocapFlash:
+    """The end of the tracking blackout: the longest run of untracked tip samples near the start.
+
+    The flood light blinds the cameras of the mocap system, so every body drops out together;
+    when the base is present its blackout confirms the tip's and, if it comes back earlier, it
+    tightens the end (a body can stay lost a sample longer by chance, never come back early).
+    """
+    t = np.asarray(t, dtype=np.float64)
+    duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    horizon = t[0] + max(20.0, 0.3 * duration)
+    runs = [r for r in runs_of(tip_untracked) if t[r[0]] <= horizon]
+    rate = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    if not runs:
+        raise InputError(where, f"no sync flash found: the tip is never untracked near the start (no tracking blackout). {OFFSET_HINT}")
+    lengths = np.array([b - a for a, b in runs])
+    order = np.argsort(-lengths, kind="stable")
+    a, b = runs[order[0]]
+    if rate <= 0 or (b - a) / rate < MIN_BLACKOUT_S:
+        raise InputError(
+            where,
+            f"no sync flash found: the longest tracking blackout near the start lasts only {b - a} samples "
+            f"({(b - a) / rate if rate else 0:.3f} s < {MIN_BLACKOUT_S} s). {OFFSET_HINT}",
+            line=None if line_of is None else line_of(a),
+        )
+    second = int(lengths[order[1]]) if lengths.size > 1 else 0
+    ratio = (b - a) / second if second else float("inf")
+    if ratio < MIN_BLACKOUT_RATIO:
+        a2 = runs[order[1]][0]
+        raise InputError(
+            where,
+            f"ambiguous sync flash: two tracking blackouts of similar length near the start "
+            f"({b - a} samples from t={t[a]:.3f} s and {second} samples from t={t[a2]:.3f} s). {OFFSET_HINT}",
+            line=None if line_of is None else line_of(a),
+        )
+    if base_untracked is not None:
+        for a2, b2 in runs_of(base_untracked):
+            if a2 < b and b2 > a and abs(b2 - b) <= 2:
+                b = min(b, b2)
+                break
+    if b >= t.size:
+        raise InputError(where, f"the tracking blackout lasts to the end of the take; no sync flash end. {OFFSET_HINT}")
+    return MocapFlash(
+        last_untracked_s=float(t[b - 1]),
+        first_tracked_s=float(t[b]),
+        start_s=float(t[a]),
+        run=(int(a), int(b)),
+        ratio=float(ratio),
+    )
+
+
+def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
+    """Low-dimensional image features: the leading principal components of the thumbnails."""
+    x = thumbs.reshape(len(thumbs), -1).astype(np.float64)
+    x = x - x.mean(axis=0)
+    k = int(max(1, min(k, x.shape[0] - 1, x.shape[1])))
+    u, s, _ = np.linalg.svd(x, full_matrices=False)
+    return u[:, :k] * s[:k]
+
+
+def _pose_design(p: np.ndarray) -> np.ndarray:
+    """Quadratic polynomial in the tip position: images are a smooth, not linear, function of pose."""
+    p = (p - p.mean(axis=0)) / (p.std(axis=0) + 1e-9)
+    cols = [np.ones(len(p))]
+    for i in range(p.shape[1]):
+        cols.append(p[:, i])
+    for i in range(p.shape[1]):
+        for j in range(i, p.shape[1]):
+            cols.append(p[:, i] * p[:, j])
+    return np.stack(cols, axis=1)
+
+
+@dataclass
+class Refinement:
+    offset_s: float
+    grid_s: np.ndarray
+    residual: np.ndarray
+    sharpness: float  # (edge residual - minimum) / minimum: how clearly the curve has a minimum
+    n_frames: int
+
+
+def refine_offset(
+    frame_t_host: list[np.ndarray],
+    features: list[np.ndarray],
+    mocap_t: np.ndarray,
+    tip_pos: np.ndarray,
+    offset0: float,
+    *,
+    window_s: float,
+    step_s: float = 0.0005,
+) -> Refinement | None:
+    """Pick the offset (within offset0 +- window) under which the tip pose best explains the images.
+
+    The image is an instantaneous function of the pose, so with the right offset a smooth map
+    from pose to image features fits best; a wrong offset pairs each image with a stale pose and
+    adds a residual that grows with tip speed. Per camera we regress the features on a quadratic
+    in the tip position (interpolated at each frame's mocap time) and sum the residuals.
+    Returns None when too few usable frames or too little motion to say anything.
+    """
+    grid = offset0 + np.arange(-window_s, window_s + step_s / 2, step_s)
+    tracked = np.all(np.isfinite(tip_pos), axis=1)
+    total = np.zeros(grid.size)
+    used = 0
+    for th, f in zip(frame_t_host, features):
+        # Only frames whose mocap samples are tracked over the whole search window, so every
+        # candidate offset is judged on the same frames.
+        ok = (th - grid[-1] > mocap_t[0]) & (th - grid[0] < mocap_t[-1])
+        ok &= _tracked_between(mocap_t, tracked, th - grid[-1], th - grid[0])
+        if ok.sum() < 30:
+            continue
+        f_ok = f[ok] - f[ok].mean(axis=0)
+        fs = f_ok / (f_ok.std(axis=0) + 1e-9)
+        th_ok = th[ok]
+        good = tracked
+        for g, o in enumerate(grid):
+            tm = th_ok - o
+            p = np.stack([np.interp(tm, mocap_t[good], tip_pos[good, c]) for c in range(3)], axis=1)
+            if np.ptp(p, axis=0).max() < 1e-6:
+                return None
+            a = _pose_design(p)
+            coef, *_ = np.linalg.lstsq(a, fs, rcond=None)
+            total[g] += float(np.sum((fs - a @ coef) ** 2))
+        used += th_ok.size
+    if used == 0:
+        return None
+    g = int(np.argmin(total))
+    best = float(grid[g])
+    if 0 < g < grid.size - 1:
+        # Sub-grid: vertex of the parabola through the minimum and its neighbours.
+        y0, y1, y2 = total[g - 1], total[g], total[g + 1]
+        den = y0 - 2 * y1 + y2
+        if den > 0:
+            best += 0.5 * step_s * (y0 - y2) / den
+    edge = 0.5 * (total[0] + total[-1])
+    sharp = float((edge - total[g]) / max(total[g], 1e-12))
+    return Refinement(offset_s=best, grid_s=grid, residual=total, sharpness=sharp, n_frames=used)
+
+
+def _tracked_between(t: np.ndarray, tracked: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """True where every mocap sample from just before ``lo`` to just after ``hi`` is tracked."""
+    bad = np.concatenate([[0], np.cumsum(~tracked)])
+    a = np.clip(np.searchsorted(t, lo, side="right") - 1, 0, t.size - 1)
+    b = np.clip(np.searchsorted(t, hi, side="left"), 0, t.size - 1)
+    return (bad[b + 1] - bad[a]) == 0
