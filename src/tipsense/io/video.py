@@ -73,6 +73,9 @@ class VideoReader:
         stream = self._container.streams.video[0]
         self._stream = stream
         cc = stream.codec_context
+        if cc is None:
+            self._container.close()
+            raise InputError(self.path, "not a readable video: no decodable video stream (truncated or damaged?)")
         self.codec = cc.name
         self.width = int(cc.width or 0)
         self.height = int(cc.height or 0)
