@@ -7,3 +7,19 @@ from pathlib import Path
 import typer
 
 from .common import app, parse_size, print_json, user_errors  # noqa: F401
+
+
+@app.command()
+@user_errors
+def inspect(
+    path: Path = typer.Argument(..., help="A Motive CSV export, a camera video (.mp4/.mkv/.h264), a servo.csv or a session folder."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON object (the last line of stdout)."),
+):
+    """Show what a Motive CSV, a video or a session folder holds: rates, units, bodies and gaps; codec, size, frames."""
+    from ..io.inspect import inspect_path, render, to_jsonable
+
+    summary = inspect_path(path)
+    if json_out:
+        print_json(to_jsonable(summary))
+    else:
+        render(summary)

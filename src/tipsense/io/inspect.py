@@ -1,0 +1,172 @@
+"""Summarise what a lab file holds (Motive CSV, camera video, servo log, or a whole session
+folder) as a JSON-ready dict, and render that summary as rich tables for `tipsense inspect`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from .video import RAW_SUFFIXES
+
+VIDEO_SUFFIXES = {".mp4", ".mkv", ".mov", ".avi"} | RAW_SUFFIXES
+
+
+def _untracked(df) -> int:
+    return int(df[["x", "y", "z"]].isna().any(axis=1).sum())
+
+
+def inspect_motive(path: str | Path) -> dict:
+    from .motive import read_motive
+
+    take = read_motive(path)
+    m = take.meta
+    return {
+        "kind": "motive",
+        "file": str(path),
+        "format_version": m.get("format_version"),
+        "take_name": m.get("take_name"),
+        "capture_rate_hz": m.get("capture_rate_hz"),
+        "export_rate_hz": m["export_rate_hz"],
+        "capture_start_time": m.get("capture_start_time"),
+        "length_units": m["length_units"],
+        "rotation_type": m.get("rotation_type"),
+        "coordinate_space": m.get("coordinate_space"),
+        "frames": m["frames"],
+        "total_exported_frames": m.get("total_exported_frames"),
+        "duration_s": m["duration_s"],
+        "rigid_bodies": {n: {"untracked": _untracked(d)} for n, d in take.rigid_bodies.items()},
+        "rigid_body_markers": {n: {"untracked": _untracked(d)} for n, d in take.rigid_body_markers.items()},
+        "markers": {n: {"untracked": _untracked(d)} for n, d in take.markers.items()},
+    }
+
+
+def inspect_video(path: str | Path, pts: str | Path | None = None) -> dict:
+    from .video import probe_video
+
+    return {"kind": "video", **probe_video(path, pts)}
+
+
+def inspect_servo(path: str | Path) -> dict:
+    from .servo import read_servo
+
+    df = read_servo(path)
+    return {
+        "kind": "servo",
+        "file": str(path),
+        "rows": len(df),
+        "t_start_s": float(df["t"].iloc[0]),
+        "t_end_s": float(df["t"].iloc[-1]),
+        "rate_hz": float((len(df) - 1) / (df["t"].iloc[-1] - df["t"].iloc[0])) if len(df) > 1 else None,
+        "goal_deg_range": [float(df["goal_deg"].min()), float(df["goal_deg"].max())],
+    }
+
+
+def inspect_session(folder: str | Path) -> dict:
+    from .session import load_session
+
+    s = load_session(folder)
+    mocap = inspect_motive(s.mocap_file)
+    problems = []
+    for role, name in (("tip", s.tip), ("base", s.base)):
+        if name not in mocap["rigid_bodies"] and not (role == "base" and s.base_pose is not None):
+            have = ", ".join(mocap["rigid_bodies"]) or "none"
+            problems.append(f"{s.mocap_file.name}: no rigid body {name!r} for the {role} (has: {have})")
+    cams = {c: inspect_video(src.video, src.pts) for c, src in s.cameras.items()}
+    return {
+        "kind": "session",
+        "name": s.name,
+        "path": str(s.path),
+        "tip": s.tip,
+        "base": s.base,
+        "base_pose": s.base_pose,
+        "cameras": cams,
+        "mocap": mocap,
+        "servo": None if s.servo_file is None else inspect_servo(s.servo_file),
+        "finger": s.finger,
+        "problems": problems,
+    }
+
+
+def inspect_path(path: str | Path) -> dict:
+    """Summary of a session folder, a Motive CSV, a servo CSV or a video, chosen by what it is."""
+    path = Path(path)
+    if path.is_dir():
+        return inspect_session(path)
+    if not path.exists():
+        raise InputError(path, "no such file or folder")
+    if path.suffix.lower() in VIDEO_SUFFIXES:
+        return inspect_video(path)
+    if path.suffix.lower() == ".csv":
+        with path.open("r", encoding="utf-8-sig", errors="replace") as f:
+            head = f.readline()
+        if head.startswith("Format Version") or head.startswith('"Format Version"'):
+            return inspect_motive(path)
+        if "goal_deg" in head:
+            return inspect_servo(path)
+        return inspect_motive(path)  # reports why it is not a Motive export
+    raise InputError(path, "not something tipsense reads (expected a Motive .csv, a video or a session folder)")
+
+
+# --- human output ---------------------------------------------------------------------------
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def render(summary: dict, console=None) -> None:
+    """Print a summary as rich tables."""
+    from rich.console import Console
+
+    console = console or Console()
+    kind = summary["kind"]
+    if kind == "session":
+        console.print(f"[bold]session {summary['name']}[/bold]  ({summary['path']})  tip={summary['tip']!r} base={summary['base']!r}")
+        for cam, v in summary["cameras"].items():
+            console.print(f"[bold]{cam}[/bold]")
+            render(v, console)
+        render(summary["mocap"], console)
+        if summary["servo"]:
+            render(summary["servo"], console)
+        for p in summary["problems"]:
+            console.print(f"[red]problem:[/red] {p}")
+        return
+    from rich.table import Table
+
+    if kind == "motive":
+        t = Table(title=f"Motive CSV {summary['file']}", show_header=False)
+        for k in ("format_version", "take_name", "capture_start_time", "capture_rate_hz", "export_rate_hz",
+                  "length_units", "rotation_type", "coordinate_space", "frames", "total_exported_frames", "duration_s"):
+            t.add_row(k, _fmt(summary.get(k)))
+        console.print(t)
+        n = summary["frames"]
+        b = Table(title="tracked objects")
+        for col in ("type", "name", "untracked", "untracked %"):
+            b.add_column(col)
+        for label, key in (("rigid body", "rigid_bodies"), ("rigid body marker", "rigid_body_markers"), ("marker", "markers")):
+            for name, v in summary[key].items():
+                b.add_row(label, name, str(v["untracked"]), f"{100 * v['untracked'] / max(n, 1):.1f}")
+        console.print(b)
+    else:
+        title = {"video": "video", "servo": "servo log"}[kind]
+        t = Table(title=f"{title} {summary['file']}", show_header=False)
+        for k, v in summary.items():
+            if k not in ("kind", "file"):
+                t.add_row(k, _fmt(v) if not isinstance(v, list) else ", ".join(_fmt(x) for x in v))
+        console.print(t)
+
+
+def to_jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
