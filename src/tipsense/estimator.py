@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,10 @@ from .postprocess import Chain
 from .preprocess import check_frame, normalize, resize_frame, to_unit_float
 
 BACKENDS = ("torch", "onnxruntime")
+
+# PIL hands back read-only arrays; to_unit_float only reads them (permute + float copy), so torch's
+# warning about non-writable arrays does not apply.
+warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -74,7 +75,9 @@ def onnx_bytes(model: nn.Module, meta: dict[str, Any]) -> bytes:
     inp = meta["input"]
     dummy = torch.zeros(1, 3, int(inp["height"]), int(inp["width"]), dtype=torch.float32)
     buf = io.BytesIO()
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # normalize() builds its mean/std tensors from lists: constants in the graph, as intended.
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         torch.onnx.export(
             wrapper,
             (dummy,),

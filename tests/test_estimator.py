@@ -1,0 +1,186 @@
+"""TipEstimator: frames of any size in, mm out, the same numbers as the training-side preprocessing
+and network; both backends; bad frames and bad model folders give clear errors; filters."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from deploy_helpers import INPUT, make_model_folder, moving_frames
+
+from tipsense.errors import InputError, TipsenseError
+from tipsense.estimator import TipEstimator
+from tipsense.models import load_model
+from tipsense.postprocess import Chain, ConstantVelocityKalman, OneEuroFilter, make_filter
+from tipsense.preprocess import normalize, resize_frame, to_unit_float
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return moving_frames(6)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, frames):
+    return make_model_folder(tmp_path_factory.mktemp("est") / "run", frames)
+
+
+def reference_mm(run, frames):
+    """What training/evaluation compute: cache-style resize, to_unit_float, normalize, net, de-scale."""
+    model, meta = load_model(run)
+    x = to_unit_float(np.stack([resize_frame(f, INPUT) for f in frames]))
+    x = normalize(x, meta["normalization"]["mean"], meta["normalization"]["std"])
+    with torch.no_grad():
+        o = model(x).numpy()
+    return o * np.array(meta["targets"]["std"]) + np.array(meta["targets"]["mean"])
+
+
+def test_estimate_equals_training_path_for_any_frame_size(run, frames):
+    ref = reference_mm(run, frames)
+    with TipEstimator.load(run) as est:
+        assert est.backend == "torch" and est.input_size == INPUT
+        for i, f in enumerate(frames):
+            e = est.estimate(f)
+            np.testing.assert_allclose(e.xyz, ref[i], atol=1e-4)
+            assert e.latency_ms > 0 and e.inference_ms > 0 and e.preprocess_ms > 0
+            assert e.latency_ms >= e.inference_ms
+        # A frame already at the input size is used as is: the dataset cache holds such frames.
+        cached = resize_frame(frames[0], INPUT)
+        np.testing.assert_allclose(est.estimate(cached).xyz, ref[0], atol=1e-4)
+        # A bigger camera frame of the same scene is resized, not rejected.
+        big = np.asarray(torch.nn.functional.interpolate(torch.as_tensor(frames[:1]).permute(0, 3, 1, 2).float(), scale_factor=3)
+                         .permute(0, 2, 3, 1).round().byte())[0]
+        assert big.shape == (360, 480, 3)
+        assert np.all(np.isfinite(est.estimate(big).xyz))
+        np.testing.assert_allclose(est.estimate_batch(frames), ref, atol=1e-4)
+        np.testing.assert_allclose(est.estimate_batch(list(frames)), ref, atol=1e-4)
+    # Different inputs give different outputs (the network is really used).
+    assert np.ptp(ref, axis=0).max() > 1e-3
+
+
+def test_onnxruntime_backend_from_folder_matches_torch(run, frames):
+    ref = reference_mm(run, frames)
+    with TipEstimator.load(run, backend="onnxruntime", threads=1) as est:
+        assert est.backend == "onnxruntime"
+        np.testing.assert_allclose(est.estimate_batch(frames), ref, atol=1e-3)
+        np.testing.assert_allclose(est.estimate(frames[2]).xyz, ref[2], atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "bad, what",
+    [
+        (np.zeros((120, 160, 3), np.float32), "uint8"),
+        (np.zeros((120, 160, 4), np.uint8), "HxWx3"),
+        (np.zeros((120, 160), np.uint8), "HxWx3"),
+        ([[1, 2, 3]], "numpy array"),
+    ],
+)
+def test_bad_frames_raise_input_error(run, bad, what):
+    with TipEstimator.load(run) as est:
+        with pytest.raises(InputError, match=what):
+            est.estimate(bad)
+
+
+def test_bad_frame_in_batch_names_its_index(run, frames):
+    with TipEstimator.load(run) as est:
+        with pytest.raises(InputError, match="frame 1"):
+            est.estimate_batch([frames[0], frames[1][..., :2], frames[2]])
+
+
+def test_closed_estimator_refuses_frames(run, frames):
+    est = TipEstimator.load(run)
+    est.close()
+    est.close()  # idempotent
+    with pytest.raises(TipsenseError, match="closed"):
+        est.estimate(frames[0])
+
+
+def test_missing_and_mismatched_model_files(run, tmp_path):
+    broken = tmp_path / "no_weights"
+    shutil.copytree(run, broken)
+    (broken / "model.safetensors").unlink()
+    with pytest.raises(InputError, match="model.safetensors"):
+        TipEstimator.load(broken)
+
+    mismatched = tmp_path / "mismatched"
+    shutil.copytree(run, mismatched)
+    meta = json.loads((mismatched / "model.json").read_text())
+    meta["architecture"] = "simplecnn"
+    (mismatched / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="do not match"):
+        TipEstimator.load(mismatched)
+
+    with pytest.raises(InputError, match="no such model"):
+        TipEstimator.load(tmp_path / "nowhere")
+    (tmp_path / "notes.txt").write_text("hi")
+    with pytest.raises(InputError, match="onnx"):
+        TipEstimator.load(tmp_path / "notes.txt")
+    with pytest.raises(TipsenseError, match="backend"):
+        TipEstimator.load(run, backend="tensorflow")
+    with pytest.raises(TipsenseError, match="threads"):
+        TipEstimator.load(run, threads=0)
+
+
+def test_post_processing_chain_runs_in_order_with_frame_times(run, frames):
+    seen = []
+
+    def shift(xyz, t):
+        seen.append(t)
+        return xyz + 100.0
+
+    def double(xyz, t):
+        return xyz * 2.0
+
+    ref = reference_mm(run, frames[:1])[0]
+    with TipEstimator.load(run, postprocess=[shift, double]) as est:
+        e = est.estimate(frames[0], t=12.5)
+    np.testing.assert_allclose(e.xyz, (ref + 100.0) * 2.0, atol=1e-3)
+    assert seen == [12.5]
+
+
+def test_one_euro_filter_smooths_jitter_and_follows_motion():
+    rng = np.random.default_rng(0)
+    t = np.arange(300) / 30.0
+    truth = np.stack([np.zeros_like(t), np.zeros_like(t), 100 + 0 * t], axis=1)
+    noisy = truth + rng.normal(0, 1.0, truth.shape)
+    f = OneEuroFilter(min_cutoff=1.0, beta=0.0)
+    out = np.array([f(p, ti) for p, ti in zip(noisy, t)])
+    assert np.std(out[30:] - truth[30:]) < 0.5 * np.std(noisy[30:] - truth[30:])
+    # A fast ramp: with beta the filter's lag stays small.
+    ramp = np.stack([50 * t, 0 * t, 0 * t], axis=1)
+    slow, fast = OneEuroFilter(min_cutoff=0.5, beta=0.0), OneEuroFilter(min_cutoff=0.5, beta=0.5)
+    lag_slow = abs(ramp[-1, 0] - [slow(p, ti) for p, ti in zip(ramp, t)][-1][0])
+    lag_fast = abs(ramp[-1, 0] - [fast(p, ti) for p, ti in zip(ramp, t)][-1][0])
+    assert lag_fast < 0.2 * lag_slow
+    f.reset()
+    np.testing.assert_allclose(f(np.array([1.0, 2.0, 3.0]), 0.0), [1, 2, 3])
+
+
+def test_kalman_filter_tracks_constant_velocity_and_reduces_noise():
+    rng = np.random.default_rng(1)
+    t = np.arange(300) / 30.0
+    truth = np.stack([20 * t, -5 * t, 100 + 0 * t], axis=1)
+    noisy = truth + rng.normal(0, 1.0, truth.shape)
+    k = ConstantVelocityKalman(accel_std=50.0, meas_std=1.0)
+    out = np.array([k(p, ti) for p, ti in zip(noisy, t)])
+    err_f = np.sqrt(np.mean((out[60:] - truth[60:]) ** 2))
+    err_n = np.sqrt(np.mean((noisy[60:] - truth[60:]) ** 2))
+    assert err_f < 0.6 * err_n
+    assert abs(np.mean(out[60:, 0] - truth[60:, 0])) < 0.3  # no steady lag on a constant velocity
+
+
+def test_filters_by_name_and_chain():
+    assert make_filter("none") is None
+    assert isinstance(make_filter("one-euro"), OneEuroFilter)
+    assert isinstance(make_filter("kalman"), ConstantVelocityKalman)
+    with pytest.raises(ValueError, match="unknown filter"):
+        make_filter("median")
+    with pytest.raises(ValueError):
+        OneEuroFilter(min_cutoff=0)
+    c = Chain([OneEuroFilter()])
+    c(np.zeros(3), 0.0)
+    c.reset()
+    assert len(c) == 1
