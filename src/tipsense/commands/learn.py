@@ -1,4 +1,4 @@
-"""Verbs of learning: train, evaluate, reproduce."""
+"""Verbs of learning: train, evaluate, baseline, reproduce."""
 
 from __future__ import annotations
 
@@ -7,3 +7,105 @@ from pathlib import Path
 import typer
 
 from .common import app, parse_size, print_json, user_errors  # noqa: F401
+
+
+@app.command()
+@user_errors
+def train(
+    dataset: Path = typer.Argument(..., help="Dataset folder written by `tipsense prepare`."),
+    out: Path = typer.Option(..., "--out", help="Run folder to create (must not exist unless --resume)."),
+    model: str = typer.Option("simplecnn", help="Architecture: simplecnn, simplecnn5 or simplecnnmini."),
+    split: str = typer.Option("trajectory", help="trajectory (whole trajectories 60/20/20), frame (random frames, leaky) or time (last trajectories are test)."),
+    jitter: float = typer.Option(0.2, help="ColorJitter strength for brightness, contrast, saturation and hue; 0 turns it off."),
+    normalize: bool = typer.Option(True, "--normalize/--no-normalize", help="Per-channel input normalisation with training-split statistics."),
+    epochs: int = typer.Option(30, help="Maximum number of epochs."),
+    seed: int = typer.Option(0, help="Seed for the split, initialisation, batch order and augmentation."),
+    camera: str = typer.Option("cam0", help="Which camera's frames to train on."),
+    batch_size: int = typer.Option(32, help="Global batch size (split across ranks under torchrun)."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    patience: int = typer.Option(8, help="Stop after this many epochs without a better validation loss."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint (its own config; new --epochs/--patience)."),
+    device: str = typer.Option("auto", help="auto (CUDA when available), cpu, cuda or cuda:N."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON line."),
+):
+    """Train a tip-position network on a dataset (runs under torchrun for DDP)."""
+    import sys
+
+    from ..train import train as run_train
+
+    s = run_train(dataset, out, model=model, split=split, jitter=jitter, normalize=normalize, epochs=epochs,
+                  seed=seed, camera=camera, batch_size=batch_size, lr=lr, patience=patience, resume=resume,
+                  device=device, progress=sys.stderr.isatty())
+    import os
+
+    if int(os.environ.get("RANK", 0)) != 0:
+        return
+    best = next((h for h in s["history"] if h["epoch"] == s["best_epoch"]), None)
+    summary = {k: v for k, v in s.items() if k != "history"}
+    if best is not None:
+        summary["best_val_mse_mm2"] = best["val_mse"]
+    if json_out:
+        print_json(summary)
+    else:
+        typer.echo(f"{out}: {s['epochs_run']} epochs, best epoch {s['best_epoch']}"
+                   + (f", val MSE {best['val_mse']:.3f} mm² (mean over axes)" if best else "")
+                   + (" (stopped early)" if s["stopped_early"] else ""))
+
+
+@app.command()
+@user_errors
+def evaluate(
+    run: Path = typer.Argument(..., help="Run folder written by `tipsense train`."),
+    data: Path = typer.Option(None, "--data", help="Dataset folder (default: the one the run was trained on)."),
+    split: str = typer.Option("test", help="Part of the run's split: test, val, train, or all (every frame of --data)."),
+    report: bool = typer.Option(True, "--report/--no-report", help="Write report.md and plots/ into the run."),
+    json_out: bool = typer.Option(False, "--json", help="Print the metrics as one JSON object (last line)."),
+):
+    """Per-axis MSE/RMSE and Euclidean error of a run on its test split, with a report."""
+    from ..evaluate import evaluate_run
+
+    r = evaluate_run(run, data, split=split, report=report)
+    if json_out:
+        print_json(r)
+        return
+    from ..report import metrics_table
+
+    typer.echo(metrics_table(r))
+    if report:
+        typer.echo(f"report: {run / 'report.md'}")
+
+
+@app.command()
+@user_errors
+def baseline(
+    dataset: Path = typer.Argument(..., help="Dataset folder written by `tipsense prepare`."),
+    method: str = typer.Option("werner", help="mean, servo (servo angle alone) or werner (3x3 grid features + RBF SVR)."),
+    split: str = typer.Option("trajectory", help="Split kind, made as `train` makes it with --seed."),
+    seed: int = typer.Option(0, help="Split seed."),
+    camera: str = typer.Option("cam0", help="Camera whose frames to use."),
+    json_out: bool = typer.Option(False, "--json", help="Print the metrics as one JSON object (last line)."),
+):
+    """A non-network baseline on the same split and metrics as `evaluate`."""
+    from ..baselines import evaluate_baseline
+
+    r = evaluate_baseline(method, dataset, split=split, seed=seed, camera=camera)
+    if json_out:
+        print_json(r)
+        return
+    from ..report import metrics_table
+
+    typer.echo(metrics_table(r))
+
+
+@app.command()
+@user_errors
+def reproduce(
+    out: Path = typer.Option(..., "--out", help="Folder for the studies, datasets, runs and the table (must not exist)."),
+    quick: bool = typer.Option(False, "--quick", help="Small studies and few epochs: under 15 minutes on 2 CPU cores."),
+):
+    """The seed's experiments on the simulator, as one markdown table."""
+    from ..reproduce import reproduce as run_reproduce
+
+    table = run_reproduce(out, quick=quick)
+    typer.echo(table.read_text())
+    typer.echo(f"table: {table}")

@@ -1,0 +1,434 @@
+"""Training: an explicit loop you can read top to bottom (``train_one_epoch``, ``evaluate``, ``train``).
+
+MSE on standardised targets, Adam, early stopping on the validation loss with a patience, the best
+weights kept in ``model.safetensors``, the last epoch's weights and optimiser state in
+``checkpoint.safetensors`` + ``checkpoint.json`` for ``--resume`` (no pickle anywhere).
+
+Under ``torchrun --nproc_per_node N`` it trains with DistributedDataParallel (gloo on CPU, NCCL on
+CUDA). Every rank builds the same global batch (seeded by epoch) and takes a contiguous share;
+losses are scaled so the averaged gradient equals the one-process gradient of the global batch;
+BatchNorm statistics are reduced over the global batch; ColorJitter parameters are drawn for the
+global batch from a (seed, epoch, step) generator. So N processes train the model one process
+would, up to float rounding. Only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from . import data as D
+from .errors import InputError, OutputExistsError, TipsenseError
+from .fsutil import atomic_dir, atomic_file, write_text_atomic
+from .models import MODELS, build_model, save_model
+from .preprocess import RESIZE_NAME, normalize, to_unit_float
+
+METRICS_COLUMNS = ["epoch", "train_loss", "val_loss", "train_mse", "val_mse",
+                   "val_rmse_x", "val_rmse_y", "val_rmse_z", "lr", "seconds"]
+# Jitter parameters that have one value per image (the rest of kornia's dict is batch-wide).
+_PER_IMAGE = ("brightness_factor", "contrast_factor", "saturation_factor", "hue_factor", "batch_prob")
+
+
+# ------------------------------------------------------------------------------ distributed
+
+
+def _dist_env() -> tuple[int, int, int]:
+    """(rank, world size, local rank) from torchrun's environment; (0, 1, 0) without it."""
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+class _GlobalBatchNorm2d(nn.BatchNorm2d):
+    """BatchNorm over the global batch of all ranks (torch's SyncBatchNorm refuses CPU tensors).
+
+    The sums go through the autograd-aware all_reduce, so the backward pass is the one of a
+    single BatchNorm over the whole batch. Same state_dict keys as nn.BatchNorm2d.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return super().forward(x)
+        from torch.distributed.nn.functional import all_reduce
+
+        c = x.shape[1]
+        count = torch.full((1,), x.numel() / c, dtype=x.dtype, device=x.device)
+        stats = all_reduce(torch.cat([x.sum((0, 2, 3)), (x * x).sum((0, 2, 3)), count]))
+        n = stats[-1]
+        mean = stats[:c] / n
+        var = (stats[c:2 * c] / n - mean * mean).clamp_min(0)
+        with torch.no_grad():
+            m = self.momentum
+            self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
+            self.running_var.mul_(1 - m).add_(var.detach() * n / (n - 1), alpha=m)
+            self.num_batches_tracked += 1
+        shape = (1, c, 1, 1)
+        y = (x - mean.view(shape)) * torch.rsqrt(var.view(shape) + self.eps)
+        return y * self.weight.view(shape) + self.bias.view(shape)
+
+
+def _global_batchnorm(module: nn.Module) -> nn.Module:
+    for name, child in module.named_children():
+        if isinstance(child, nn.BatchNorm2d) and not isinstance(child, _GlobalBatchNorm2d):
+            new = _GlobalBatchNorm2d(child.num_features, child.eps, child.momentum, child.affine)
+            new.load_state_dict(child.state_dict())
+            setattr(module, name, new)
+        else:
+            _global_batchnorm(child)
+    return module
+
+
+def _all_sum(values: list[float], device: torch.device, world: int) -> np.ndarray:
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    if world > 1:
+        dist.all_reduce(t)
+    return t.cpu().numpy()
+
+
+# ------------------------------------------------------------------------------ inputs
+
+
+def make_jitter(strength: float):
+    """kornia ColorJitter with one value for brightness, contrast, saturation and hue (0: none)."""
+    if strength <= 0:
+        return None
+    import kornia.augmentation as K
+
+    return K.ColorJitter(strength, strength, strength, min(strength, 0.5), p=1.0)
+
+
+def _jitter(aug, x: torch.Tensor, *, key: list[int], global_n: int, lo: int) -> torch.Tensor:
+    """Apply this rank's rows [lo, lo+len(x)) of jitter parameters drawn for the whole global batch."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(np.random.default_rng(key).integers(2**62)))
+        params = aug.forward_parameters(torch.Size((global_n, *x.shape[1:])))
+    params = {k: (v[lo:lo + len(x)] if k in _PER_IMAGE else v) for k, v in params.items()}
+    params["forward_input_shape"] = torch.tensor(x.shape)
+    params = {k: v.to(x.device) if torch.is_tensor(v) and k != "forward_input_shape" else v for k, v in params.items()}
+    return aug(x, params=params)
+
+
+def model_inputs(images: np.ndarray, normalization: dict | None, device: torch.device) -> torch.Tensor:
+    """uint8 NHWC batch -> the network's input (the estimator does the same via tipsense.preprocess)."""
+    x = to_unit_float(torch.from_numpy(np.ascontiguousarray(images)).to(device))
+    norm = normalization or {}
+    return normalize(x, norm.get("mean"), norm.get("std"))
+
+
+# ------------------------------------------------------------------------------ the loop
+
+
+def train_one_epoch(model, ds, batch_list, optimizer, *, norm, tmean, tstd, aug, device, epoch, seed,
+                    rank=0, world=1, progress=None, task=None) -> dict[str, float]:
+    """One pass over the training batches; returns the global train loss and MSE (mm²)."""
+    model.train()
+    sse = np.zeros(3)
+    n_total = 0
+    for step, batch in enumerate(batch_list):
+        part = D.shard(batch, rank, world)
+        lo = sum(len(p) for p in np.array_split(batch, world)[:rank])
+        x = to_unit_float(torch.from_numpy(ds.read_images(part)).to(device))
+        if aug is not None:  # on [0, 1] images, before normalisation, like the seed
+            x = _jitter(aug, x, key=[seed, epoch, step], global_n=len(batch), lo=lo)
+        x = normalize(x, norm["mean"], norm["std"]) if norm else x
+        y = (torch.from_numpy(ds.targets(part)).to(device) - tmean) / tstd
+        out = model(x)
+        err2 = (out - y).pow(2)
+        # scaled so that DDP's gradient average equals the gradient of the global-batch mean
+        loss = err2.sum() / (len(batch) * 3) * world
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        sse += err2.detach().sum(0).cpu().double().numpy()
+        n_total += len(part)
+        if progress is not None:
+            progress.advance(task)
+    s = _all_sum([*sse, n_total], device, world)
+    per_axis = s[:3] / s[3]
+    return {"train_loss": float(per_axis.mean()), "train_mse": float((per_axis * tstd.cpu().double().numpy() ** 2).mean())}
+
+
+@torch.no_grad()
+def evaluate(model, ds, rows, *, norm, tmean, tstd, device, batch_size=64, rank=0, world=1) -> dict[str, float]:
+    """Loss (standardised targets) and per-axis RMSE (mm) of ``rows``, sharded over the ranks."""
+    model.eval()
+    mine = D.shard(np.asarray(rows), rank, world)
+    sse = np.zeros(3)
+    for b in D.batches(mine, batch_size, shuffle=False):
+        out = model(model_inputs(ds.read_images(b), norm, device))
+        y = (torch.from_numpy(ds.targets(b)).to(device) - tmean) / tstd
+        sse += (out - y).pow(2).sum(0).cpu().double().numpy()
+    s = _all_sum([*sse, len(mine)], device, world)
+    per_axis = s[:3] / max(s[3], 1)
+    mm2 = per_axis * tstd.cpu().double().numpy() ** 2
+    return {"val_loss": float(per_axis.mean()), "val_mse": float(mm2.mean()),
+            **{f"val_rmse_{a}": float(np.sqrt(v)) for a, v in zip("xyz", mm2)}}
+
+
+# ------------------------------------------------------------------------------ checkpoints
+
+
+def _save_checkpoint(run: Path, model: nn.Module, optimizer, state: dict[str, Any]) -> None:
+    tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    opt = optimizer.state_dict()
+    for pid, st in opt["state"].items():
+        for name, v in st.items():
+            tensors[f"optim/{pid}/{name}"] = torch.as_tensor(v).detach().cpu().contiguous()
+    with atomic_file(run / "checkpoint.safetensors") as tmp:
+        save_file(tensors, str(tmp))
+    write_text_atomic(run / "checkpoint.json", json.dumps({**state, "param_groups": opt["param_groups"]}, indent=2) + "\n")
+
+
+def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, Any]]:
+    """(model state, optimizer state dict, training state) from a run folder."""
+    cj, cs = run / "checkpoint.json", run / "checkpoint.safetensors"
+    for p in (cj, cs):
+        if not p.is_file():
+            raise InputError(p, "missing: --resume needs the checkpoint of an earlier run")
+    try:
+        state = json.loads(cj.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(cj, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    tensors = load_file(str(cs))
+    model_state = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
+    opt_state: dict[int, dict[str, torch.Tensor]] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim/"):
+            _, pid, name = k.split("/", 2)
+            opt_state.setdefault(int(pid), {})[name] = v
+    return model_state, {"state": opt_state, "param_groups": state.pop("param_groups")}, state
+
+
+def _save_model_atomic(run: Path, model: nn.Module, meta: dict[str, Any]) -> None:
+    """Write model.safetensors + model.json beside each other, each renamed into place."""
+    tmp = Path(tempfile.mkdtemp(prefix=".model.", dir=run))
+    try:
+        save_model(tmp, model, meta)
+        for name in ("model.safetensors", "model.json"):
+            os.replace(tmp / name, run / name)
+    finally:
+        for p in tmp.iterdir():
+            p.unlink()
+        tmp.rmdir()
+
+
+def _write_metrics(run: Path, rows: list[dict[str, Any]]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=METRICS_COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in METRICS_COLUMNS})
+    write_text_atomic(run / "metrics.csv", buf.getvalue())
+
+
+def _read_metrics(run: Path) -> list[dict[str, Any]]:
+    path = run / "metrics.csv"
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: (int(v) if k == "epoch" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+# ------------------------------------------------------------------------------ entry point
+
+
+def resolve_device(device: str) -> torch.device:
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise TipsenseError(f"unknown device {device!r}; use auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise TipsenseError(f"device {device!r} asked for, but torch sees no CUDA GPU")
+    return dev
+
+
+def train(
+    dataset: str | Path,
+    out: str | Path,
+    *,
+    model: str = "simplecnn",
+    split: str = "trajectory",
+    jitter: float = 0.2,
+    normalize: bool = True,
+    epochs: int = 30,
+    seed: int = 0,
+    camera: str = "cam0",
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    patience: int = 8,
+    resume: bool = False,
+    device: str = "auto",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Train a model on a dataset folder into the run folder ``out``; returns a summary.
+
+    With ``resume=True`` the run's own config (split, model, recipe, seed) is used and training
+    continues from its last checkpoint up to ``epochs`` with the given ``patience``.
+    """
+    out = Path(out)
+    if model.lower() not in MODELS:
+        raise TipsenseError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
+    if split not in D.SPLITS:
+        raise TipsenseError(f"unknown split {split!r}; choose one of {', '.join(D.SPLITS)}")
+    if epochs < 1 or batch_size < 1 or patience < 1:
+        raise TipsenseError("--epochs, --batch-size and --patience must be at least 1")
+    if resume and not out.is_dir():
+        raise InputError(out, "--resume: no such run folder")
+    if not resume and out.exists():
+        raise OutputExistsError(out)
+
+    rank, world, local_rank = _dist_env()
+    dev = resolve_device(device)
+    if dev.type == "cuda" and world > 1:
+        dev = torch.device("cuda", local_rank)
+        torch.cuda.set_device(dev)
+    started_here = False
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        started_here = True
+        if dev.type == "cpu":  # the cores are shared by the ranks
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
+    try:
+        ctx = atomic_dir(out) if rank == 0 and not resume else contextlib.nullcontext(out if rank == 0 else None)
+        with ctx as work:
+            summary = _fit(dataset, work, out, model=model, split=split, jitter=jitter, normalize=normalize,
+                           epochs=epochs, seed=seed, camera=camera, batch_size=batch_size, lr=lr,
+                           patience=patience, resume=resume, device=dev, progress=progress,
+                           rank=rank, world=world)
+            if world > 1:
+                dist.barrier()
+    finally:
+        if started_here:
+            dist.destroy_process_group()
+    return summary
+
+
+def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normalize, epochs, seed, camera,
+         batch_size, lr, patience, resume, device, progress, rank, world) -> dict[str, Any]:
+    main = rank == 0
+    config = dict(model=model.lower(), split=split, jitter=float(jitter), normalize=bool(normalize), epochs=epochs,
+                  seed=seed, camera=camera, batch_size=batch_size, lr=lr, patience=patience)
+    if resume:
+        model_state, opt_state, state = _load_checkpoint(out)
+        config = {**state["config"], "epochs": epochs, "patience": patience}
+        ds = D.open_dataset(dataset, camera=config["camera"])
+        if state["dataset"]["fingerprint"] != ds.fingerprint:
+            raise InputError(ds.path / "meta" / "info.json", "fingerprint differs from the dataset this run was trained on")
+        split_obj = D.read_split(out / "split.json")
+        norm, targets = state["normalization"], state["targets"]
+        history = _read_metrics(out)
+    else:
+        ds = D.open_dataset(dataset, camera=camera)
+        split_obj = D.make_split(ds, split, seed=seed)
+        train_rows = D.split_rows(ds, split_obj, "train")
+        if config["normalize"]:
+            m, s = D.channel_stats(ds, train_rows)
+            norm = {"mean": m, "std": s}
+        else:
+            norm = {"mean": None, "std": None}
+        tm, ts = D.target_stats(ds, train_rows)
+        targets = {"names": list(D.TARGETS), "units": "mm", "mean": tm, "std": ts}
+        history, state = [], {"epoch": 0, "best_val_loss": None, "best_epoch": None, "bad_epochs": 0}
+        if main:
+            write_text_atomic(work / "split.json", json.dumps(split_obj, indent=2) + "\n")
+    rows = {p: D.split_rows(ds, split_obj, p) for p in ("train", "val", "test")}
+    if len(rows["train"]) == 0 or len(rows["val"]) == 0:
+        raise InputError(ds.path, f"the {config['split']} split left no training or validation frames")
+
+    torch.manual_seed(config["seed"])
+    net = build_model(config["model"], outputs=3, input_size=ds.image_size)
+    if resume:
+        net.load_state_dict(model_state)
+    if world > 1:
+        net = _global_batchnorm(net)
+    net.to(device)
+    model_for_step = net
+    if world > 1:
+        model_for_step = nn.parallel.DistributedDataParallel(net, device_ids=[device.index] if device.type == "cuda" else None)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config["lr"])
+    if resume:
+        optimizer.load_state_dict(opt_state)
+    aug = make_jitter(config["jitter"])
+    tmean = torch.tensor(targets["mean"], dtype=torch.float32, device=device)
+    tstd = torch.tensor(targets["std"], dtype=torch.float32, device=device)
+    normd = norm if norm["mean"] is not None else None
+
+    meta = {
+        "architecture": config["model"],
+        "input": {"width": ds.image_size[0], "height": ds.image_size[1], "camera": ds.camera, "resize": RESIZE_NAME},
+        "normalization": norm,
+        "targets": targets,
+        "config": config,
+        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "dataset": {"path": str(Path(dataset).resolve()), "fingerprint": ds.fingerprint},
+        "split": {"kind": split_obj["kind"], **{p: int(len(r)) for p, r in rows.items()}},
+    }
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    show = progress and main
+    start_epoch = state["epoch"]
+    stopped_early = state["bad_epochs"] >= config["patience"]
+    t_all = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  disable=not show, transient=False) as bar:
+        ep_task = bar.add_task(f"train {config['model']}", total=config["epochs"], completed=start_epoch)
+        batch_task = bar.add_task("  batches", total=None)
+        for epoch in range(start_epoch, config["epochs"]):
+            if stopped_early:
+                break
+            t0 = time.perf_counter()
+            blist = D.batches(rows["train"], config["batch_size"], shuffle=True, seed=config["seed"], epoch=epoch)
+            bar.reset(batch_task, total=len(blist))
+            tr = train_one_epoch(model_for_step, ds, blist, optimizer, norm=normd, tmean=tmean, tstd=tstd, aug=aug,
+                                 device=device, epoch=epoch, seed=config["seed"], rank=rank, world=world,
+                                 progress=bar, task=batch_task)
+            va = evaluate(net, ds, rows["val"], norm=normd, tmean=tmean, tstd=tstd, device=device,
+                          batch_size=max(64, config["batch_size"]), rank=rank, world=world)
+            rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"],
+                   "seconds": time.perf_counter() - t0}
+            history.append(rec)
+            improved = state["best_val_loss"] is None or va["val_loss"] < state["best_val_loss"]
+            if improved:
+                state.update(best_val_loss=va["val_loss"], best_epoch=epoch + 1, bad_epochs=0)
+            else:
+                state["bad_epochs"] += 1
+            state["epoch"] = epoch + 1
+            stopped_early = state["bad_epochs"] >= config["patience"]
+            if main:
+                meta["training"] = {"epochs_run": epoch + 1, "best_epoch": state["best_epoch"],
+                                    "best_val_loss": state["best_val_loss"], "best_val_mse_mm2":
+                                    min(h["val_mse"] for h in history if h["epoch"] == state["best_epoch"]),
+                                    "stopped_early": stopped_early, "world_size": world, "device": device.type}
+                if improved:
+                    _save_model_atomic(work, net, meta)
+                else:  # keep the best weights, but record how far training went
+                    old = json.loads((work / "model.json").read_text())
+                    old["training"] = meta["training"]
+                    write_text_atomic(work / "model.json", json.dumps(old, indent=2) + "\n")
+                _write_metrics(work, history)
+                _save_checkpoint(work, net, optimizer, {
+                    **state, "config": config, "normalization": norm, "targets": targets,
+                    "dataset": meta["dataset"]})
+            bar.update(ep_task, completed=epoch + 1,
+                       description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
+                                   f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")
+    return {"run": str(out), "epochs_run": state["epoch"], "best_epoch": state["best_epoch"],
+            "best_val_loss": state["best_val_loss"], "stopped_early": stopped_early,
+            "seconds": time.perf_counter() - t_all, "train_frames": int(len(rows["train"])),
+            "history": history}
