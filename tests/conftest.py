@@ -29,3 +29,13 @@ def _one_thread():
     except ImportError:
         pass
     yield
+
+
+@pytest.fixture(scope="session")
+def tiny_study(tmp_path_factory) -> Path:
+    """A 3-session simulated study (~6 s each after the flash, 160x120, marker on, seed 0)."""
+    from tipsense.sim.study import simulate_study
+
+    out = tmp_path_factory.mktemp("sim") / "study"
+    simulate_study(out, trajectories=3, seconds=6.0, marker=True, seed=0, size=(160, 120), progress=False)
+    return out

@@ -1,0 +1,189 @@
+"""Record one simulated take into a raw session folder, exactly as the rig would (docs/formats.md).
+
+Timeline (host clock): the servo log starts at 0; the cameras start a little later; about a second
+after that a flood light shines for about a second (the sync flash); the motion starts after it.
+Motion capture runs on its own clock, 0 at its first exported frame, ``mocap_to_host_s`` behind.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..io.videowrite import VideoWriter
+from .kinematics import Build, bend_history, tip_pose
+from .mocap import add_noise, draw_base_pose, to_booth, untracked_mask, write_motive_csv
+from .renderer import CameraRenderer, Look, flicker_factor
+from .trajectories import servo_goal, servo_present
+
+FPS = 30.0
+MOCAP_HZ = 60.0
+SERVO_HZ = 50.0
+DT = 0.002  # physics grid, s
+CAMERAS = ("cam0", "cam1")
+
+
+@dataclass
+class SessionPlan:
+    """Everything drawn for one take (written to truth/truth.json)."""
+
+    name: str
+    seconds: float
+    mocap_to_host_s: float
+    cam_start_s: float
+    cam1_delay_s: float
+    flash_on_s: float
+    flash_off_s: float
+    motion_start_s: float
+    end_s: float
+    mocap_end_s: float
+    length_units: str
+    dropout_rate: float
+    gap_rate: float
+    gap_length: int
+    pos_noise_mm: float
+    rot_noise_deg: float
+    wear: float
+    exposure_s: dict
+    look: Look
+
+
+def plan_session(name: str, seconds: float, wear: float, look: Look, rng: np.random.Generator) -> SessionPlan:
+    offset = float(rng.uniform(0.2, 3.0))
+    cam_start = float(rng.uniform(0.3, 1.0))
+    flash_on = max(cam_start + float(rng.uniform(0.8, 1.3)), offset + float(rng.uniform(0.3, 0.6)))
+    flash_off = flash_on + float(rng.uniform(0.8, 1.2))
+    end = flash_off + seconds
+    return SessionPlan(
+        name=name,
+        seconds=seconds,
+        mocap_to_host_s=offset,
+        cam_start_s=cam_start,
+        cam1_delay_s=float(rng.uniform(0.002, 0.008)),
+        flash_on_s=flash_on,
+        flash_off_s=flash_off,
+        motion_start_s=flash_off + float(rng.uniform(0.4, 1.0)),
+        end_s=end,
+        mocap_end_s=end + float(rng.uniform(0.3, 1.0)),
+        length_units=str(rng.choice(["Millimeters", "Meters"], p=[0.75, 0.25])),
+        dropout_rate=float(rng.uniform(0.002, 0.01)),
+        gap_rate=float(rng.uniform(0.0005, 0.002)),
+        gap_length=int(rng.integers(4, 16)),
+        pos_noise_mm=float(rng.uniform(0.08, 0.2)),
+        rot_noise_deg=float(rng.uniform(0.05, 0.2)),
+        wear=wear,
+        exposure_s={"cam0": look.exposure_s, "cam1": look.exposure_s},
+        look=look,
+    )
+
+
+def _camera_times(plan: SessionPlan, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    n = int((plan.end_s - plan.cam_start_s) * FPS)
+    base = plan.cam_start_s + np.arange(n) / FPS
+    out = {}
+    for cam, delay in (("cam0", 0.0), ("cam1", plan.cam1_delay_s)):
+        out[cam] = np.round(base + delay + rng.normal(0, 0.0004, n), 6)  # capture jitter, ~0.4 ms
+    return out
+
+
+def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.random.Generator, advance=None) -> None:
+    """Write ``folder`` (must exist, empty) with cam0/cam1.mp4, mocap.csv, servo.csv, session.json, truth/."""
+    folder = Path(folder)
+    (folder / "truth").mkdir()
+    grid = np.arange(0.0, plan.mocap_end_s + 0.5, DT)
+    goal = servo_goal(grid[-1], DT, rng, start_s=plan.motion_start_s)[: len(grid)]
+    present = servo_present(goal, DT)
+    bend = bend_history(present, DT, build, plan.wear)
+
+    # --- cameras
+    times = _camera_times(plan, rng)
+    look = plan.look
+    frames_rows = []
+    for cam in CAMERAS:
+        t = times[cam]
+        e = plan.exposure_s[cam]
+        b = np.interp(t, grid, bend)
+        sv = np.interp(t, grid, present)
+        overlap = np.clip(np.minimum(t + e, plan.flash_off_s) - np.maximum(t, plan.flash_on_s), 0, None) / e
+        flick = flicker_factor(t, look)
+        renderer = CameraRenderer(build, cam, size, look, seed=int(rng.integers(2**31)))
+        with VideoWriter(folder / f"{cam}.mp4", size[0], size[1], FPS) as vw:
+            for k in range(len(t)):
+                vw.write(renderer.render(b[k], sv[k], flicker=flick[k], flash=overlap[k]), t[k])
+                if advance:
+                    advance(1)
+        del renderer
+        pos, quat = tip_pose(b, build)
+        frames_rows.append(
+            pd.DataFrame(
+                {"camera": cam, "frame_index": np.arange(len(t)), "t": t,
+                 "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
+                 "qx": quat[:, 0], "qy": quat[:, 1], "qz": quat[:, 2], "qw": quat[:, 3],
+                 "bend_deg": b, "servo_deg": sv}
+            )
+        )
+    pd.concat(frames_rows).to_csv(folder / "truth" / "frames.csv", index=False, float_format="%.6f")
+
+    # --- motion capture
+    n_m = int((plan.mocap_end_s - plan.mocap_to_host_s) * MOCAP_HZ) + 1
+    t_m = np.arange(n_m) / MOCAP_HZ
+    t_host = t_m + plan.mocap_to_host_s
+    bm = np.interp(t_host, grid, bend)
+    tip_p, tip_q = tip_pose(bm, build)
+    base_p, base_q = draw_base_pose(rng)
+    in_flash = (t_host >= plan.flash_on_s) & (t_host <= plan.flash_off_s)
+    bodies, tracked = {}, {}
+    for name in ("tip", "base"):
+        if name == "tip":
+            p, q = to_booth(base_p, base_q, tip_p, tip_q)
+        else:
+            p, q = np.tile(base_p, (n_m, 1)), np.tile(base_q, (n_m, 1))
+        p, q = add_noise(p, q, rng, pos_sigma_mm=plan.pos_noise_mm, rot_sigma_deg=plan.rot_noise_deg)
+        lost = untracked_mask(n_m, rng, dropout_rate=plan.dropout_rate, gap_rate=plan.gap_rate, gap_length=plan.gap_length)
+        tracked[name] = ~(lost | in_flash)
+        err = rng.uniform(0.08, 0.25) * (1 + 0.2 * rng.standard_normal(n_m)) ** 2
+        bodies[name] = (p, q, err, tracked[name])
+    start = f"2024-{rng.integers(1, 13):02d}-{rng.integers(1, 29):02d} {rng.integers(1, 13):02d}.{rng.integers(0, 60):02d}.{rng.integers(0, 60):02d}.{rng.integers(0, 1000):03d} {rng.choice(['AM', 'PM'])}"
+    write_motive_csv(folder / "mocap.csv", rate_hz=MOCAP_HZ, bodies=bodies, units=plan.length_units,
+                     take_name=f"Take {plan.name}", start_time=start, rng=rng)
+    pd.DataFrame(
+        {"frame": np.arange(n_m), "t": t_m,
+         "x": tip_p[:, 0], "y": tip_p[:, 1], "z": tip_p[:, 2],
+         "qx": tip_q[:, 0], "qy": tip_q[:, 1], "qz": tip_q[:, 2], "qw": tip_q[:, 3],
+         **{f"base_{k}": np.full(n_m, v) for k, v in zip(("x", "y", "z"), base_p)},
+         **{f"base_{k}": np.full(n_m, v) for k, v in zip(("qx", "qy", "qz", "qw"), base_q)},
+         "tip_tracked": tracked["tip"].astype(int), "base_tracked": tracked["base"].astype(int)}
+    ).to_csv(folder / "truth" / "mocap.csv", index=False, float_format="%.6f")
+
+    # --- servo log (host clock, ~50 Hz with scheduling jitter)
+    n_s = int(grid[-1] * SERVO_HZ)
+    t_s = np.sort(np.arange(n_s) / SERVO_HZ + rng.uniform(0, 0.002, n_s))
+    idx = np.minimum(np.searchsorted(grid, t_s), len(grid) - 1)
+    pd.DataFrame({"t": t_s, "goal_deg": goal[idx], "present_deg": present[idx]}).to_csv(
+        folder / "servo.csv", index=False, float_format="%.4f"
+    )
+
+    # --- session description (nothing here reveals the truth)
+    session = {
+        "schema": "tipsense.session/1",
+        "cameras": {cam: {"video": f"{cam}.mp4", "exposure_s": plan.exposure_s[cam]} for cam in CAMERAS},
+        "mocap": {"file": "mocap.csv", "tip": "tip", "base": "base"},
+        "servo": "servo.csv",
+        "finger": {"build": build.name, "marker": bool(look.marker)},
+        "notes": "",
+    }
+    (folder / "session.json").write_text(json.dumps(session, indent=2) + "\n", encoding="utf-8")
+    plan_dict = {k: v for k, v in plan.__dict__.items() if k != "look"}
+    truth = {
+        "schema": "tipsense.truth/1",
+        "mocap_to_host_s": plan.mocap_to_host_s,
+        "flash": {"on_host_s": plan.flash_on_s, "off_host_s": plan.flash_off_s},
+        "base_pose": {"p": base_p.tolist(), "q": base_q.tolist()},
+        "build": build.to_dict(),
+        "session": {**plan_dict, "look": look.to_dict()},
+    }
+    (folder / "truth" / "truth.json").write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")

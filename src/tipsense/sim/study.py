@@ -1,0 +1,104 @@
+"""A simulated study: several takes spread over finger builds, lighting conditions and wear levels."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import TipsenseError
+from ..fsutil import atomic_dir
+from .kinematics import draw_build
+from .recorder import FPS, Look, plan_session, record_session
+
+N_BUILDS = 3
+AMBIENT_COLOURS = {
+    "tungsten": (1.0, 0.78, 0.55),
+    "fluorescent": (0.92, 1.0, 0.95),
+    "daylight": (0.9, 0.95, 1.0),
+    "led-warm": (1.0, 0.88, 0.72),
+}
+
+
+def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
+    colour = list(AMBIENT_COLOURS)[rng.integers(len(AMBIENT_COLOURS))]
+    mains = float(rng.choice([50.0, 60.0])) * (1 + rng.uniform(-3e-4, 3e-4))
+    return Look(
+        wear=wear,
+        ambient=float(rng.choice([rng.uniform(0.0, 0.1), rng.uniform(0.1, 0.5), rng.uniform(0.5, 1.2)])),
+        ambient_rgb=AMBIENT_COLOURS[colour],
+        mains_hz=mains,
+        flicker=float(rng.uniform(0.03, 0.3)),
+        flicker_phase=float(rng.uniform(0, 2 * np.pi)),
+        led_power=float(rng.uniform(0.85, 1.15)),
+        exposure_s=float(np.round(rng.uniform(0.008, 0.03), 4)),
+        noise=float(rng.uniform(0.008, 0.02)),
+        marker=marker,
+        dirt_seed=int(rng.integers(2**31)),
+    )
+
+
+def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = True, seed: int = 0,
+                   size=(480, 360), progress: bool = True) -> list[Path]:
+    """Write ``out/study.json`` and one raw session per trajectory (``out/s000`` ...); returns their paths."""
+    out = Path(out)
+    w, h = size
+    if w % 2 or h % 2 or w < 16 or h < 16:
+        raise TipsenseError(f"--size {w}x{h}: width and height must be even and at least 16 (H.264 4:2:0)")
+    if trajectories < 1 or seconds <= 0:
+        raise TipsenseError("need at least one trajectory and a positive length")
+    root = np.random.default_rng(seed)
+    n_builds = min(N_BUILDS, trajectories)
+    builds = [draw_build(root, "ABCDEFGH"[i]) for i in range(n_builds)]
+    max_wear = root.uniform(0.5, 1.0, n_builds)  # how far each finger degrades over the study
+    per_build = [sum(1 for i in range(trajectories) if i % n_builds == b) for b in range(n_builds)]
+    names = [f"s{i:03d}" for i in range(trajectories)]
+    total_frames = 0
+    plans = []
+    for i, name in enumerate(names):
+        rng = np.random.default_rng([seed, i])
+        b = i % n_builds
+        k = i // n_builds
+        wear = float(max_wear[b] * k / max(1, per_build[b] - 1) * 0.95 + rng.uniform(0, 0.05))
+        look = draw_look(rng, wear=wear, marker=marker)
+        plan = plan_session(name, seconds, wear, look, rng)
+        plans.append((plan, builds[b], rng))
+        total_frames += 2 * int((plan.end_s - plan.cam_start_s) * FPS)
+
+    with atomic_dir(out) as tmp, _progress(progress, total_frames) as advance:
+        for plan, build, rng in plans:
+            folder = tmp / plan.name
+            folder.mkdir()
+            record_session(folder, plan, build, (w, h), rng, advance)
+        study = {
+            "schema": "tipsense.study/1",
+            "created_by": "tipsense simulate",
+            "seed": seed,
+            "size": {"width": w, "height": h},
+            "sessions": [{"name": p.name, "build": b.name, "marker": marker} for p, b, _ in plans],
+        }
+        (tmp / "study.json").write_text(json.dumps(study, indent=2) + "\n", encoding="utf-8")
+    return [out / n for n in names]
+
+
+class _progress:
+    """A rich progress bar over camera frames (silent when disabled)."""
+
+    def __init__(self, enabled: bool, total: int):
+        self.enabled, self.total = enabled, total
+
+    def __enter__(self):
+        if not self.enabled:
+            return lambda n: None
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        self._p = Progress(TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                           TimeRemainingColumn())
+        self._p.__enter__()
+        task = self._p.add_task("frames", total=self.total)
+        return lambda n: self._p.advance(task, n)
+
+    def __exit__(self, *exc):
+        if self.enabled:
+            self._p.__exit__(*exc)
