@@ -415,6 +415,7 @@ def run_live(
             est.close()
         raise
 
+    backend_name = est.backend
     slot = LatestSlot(drop=not (fast and not src.live))
     stop = threading.Event()
     state = {"captured": 0, "corrupt": 0, "reopened": 0, "error": None}
@@ -471,5 +472,5 @@ def run_live(
         "interrupted": interrupted,
         "seconds": round(seconds, 3),
         "fps": round(frames / seconds, 2) if seconds > 0 else None,
-        "backend": est.backend,
+        "backend": backend_name,
     }

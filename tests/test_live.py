@@ -1,0 +1,198 @@
+"""Live pose stream: one JSON record per frame, CSV and UDP outputs, latest-frame-wins dropping with
+a really slow estimator, corrupt frames skipped, Ctrl-C exits 0, and clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from deploy_helpers import FPS, decode_clip, encode_clip, make_model_folder, moving_frames
+from typer.testing import CliRunner
+
+from tipsense.cli import app
+from tipsense.errors import InputError, TipsenseError
+from tipsense.estimator import TipEstimator
+from tipsense.live import GstSource, LatestSlot, parse_udp, run_live
+
+N = 24
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    return encode_clip(tmp_path_factory.mktemp("live") / "cam0.mp4", moving_frames(N), t0=0.5)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    return make_model_folder(tmp_path_factory.mktemp("live_model") / "run", moving_frames(8))
+
+
+def read_jsonl(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def test_fast_file_writes_one_json_line_per_frame(run, clip, capsys):
+    stats = run_live(run, str(clip), out="-", fast=True)
+    recs = read_jsonl(capsys.readouterr().out)
+    assert stats["frames"] == N and stats["dropped"] == 0 and stats["corrupt"] == 0
+    assert len(recs) == N
+    assert [r["frame"] for r in recs] == list(range(N))
+    assert all(set(r) == {"t", "frame", "x", "y", "z", "latency_ms"} for r in recs)
+    np.testing.assert_allclose([r["t"] for r in recs], 0.5 + np.arange(N) / FPS, atol=1e-4)
+    # The records are the estimator's positions on the decoded frames.
+    with TipEstimator.load(run) as est:
+        ref = est.estimate_batch(decode_clip(clip))
+    np.testing.assert_allclose([[r["x"], r["y"], r["z"]] for r in recs], ref, atol=1e-4)
+
+
+def test_csv_and_jsonl_files(run, clip, tmp_path):
+    csv, jsonl = tmp_path / "poses.csv", tmp_path / "poses.jsonl"
+    stats = run_live(run, str(clip), out=[str(csv), str(jsonl)], fast=True)
+    df = pd.read_csv(csv)
+    assert list(df.columns) == ["t", "frame", "x", "y", "z", "latency_ms"]
+    assert len(df) == N == stats["frames"]
+    recs = read_jsonl(jsonl.read_text())
+    np.testing.assert_allclose(df[["x", "y", "z"]].to_numpy(), [[r["x"], r["y"], r["z"]] for r in recs])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["poses.csv", "poses.jsonl"]
+
+
+def test_slow_estimator_drops_stale_frames_and_counts_them(run, clip, capsys):
+    def slow(xyz, t):  # a real estimator made really slow: ~4 camera periods per frame
+        time.sleep(4 / FPS)
+        return xyz
+
+    stats = run_live(run, str(clip), out="-", postprocess=[slow])
+    recs = read_jsonl(capsys.readouterr().out)
+    assert stats["captured"] == N
+    assert stats["frames"] + stats["dropped"] == N
+    assert stats["dropped"] >= N // 2
+    assert len(recs) == stats["frames"] >= 3
+    idx = [r["frame"] for r in recs]
+    assert idx == sorted(idx) and idx[0] == 0 and len(set(idx)) == len(idx)
+    # Latest frame wins: consecutive estimated frames skip the stale ones in between.
+    assert max(np.diff(idx)) >= 2
+    # Played at its own rate: the run takes about the clip's duration.
+    assert stats["seconds"] >= (N - 1) / FPS * 0.8
+
+
+def test_udp_datagrams_reach_localhost(run, clip):
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(5.0)
+    port = rx.getsockname()[1]
+    try:
+        stats = run_live(run, str(clip), out=f"udp://127.0.0.1:{port}", fast=True)
+        got = [json.loads(rx.recv(65536)) for _ in range(stats["frames"])]
+    finally:
+        rx.close()
+    assert [g["frame"] for g in got] == list(range(N))
+    assert all(np.isfinite([g["x"], g["y"], g["z"]]).all() for g in got)
+
+
+def test_corrupt_frames_are_skipped_and_counted(run, clip, tmp_path, capsys):
+    data = bytearray(clip.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 400] = np.random.default_rng(1).integers(0, 255, 400, dtype=np.uint8).tobytes()
+    bad = tmp_path / "damaged.mp4"
+    bad.write_bytes(bytes(data))
+    stats = run_live(run, str(bad), out="-", fast=True)
+    recs = read_jsonl(capsys.readouterr().out)
+    assert stats["corrupt"] >= 1
+    assert len(recs) == stats["frames"] >= N // 2
+    assert stats["frames"] + stats["corrupt"] <= N + 1
+
+
+def test_bad_inputs_are_clear_errors(run, clip, tmp_path):
+    with pytest.raises(InputError, match="no such video file"):
+        run_live(run, str(tmp_path / "missing.mp4"))
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"\x00" * 1000)
+    with pytest.raises(InputError, match="junk.mp4"):
+        run_live(run, str(junk))
+    with pytest.raises(InputError, match="/dev/video99"):
+        run_live(run, "/dev/video99")
+    with pytest.raises(TipsenseError, match="cannot resolve"):
+        run_live(run, str(clip), out="udp://no-such-host.invalid:9999")
+    with pytest.raises(TipsenseError, match="udp://HOST:PORT"):
+        parse_udp("udp://localhost")
+    assert parse_udp("udp://[::1]:5005") == ("::1", 5005)
+    with pytest.raises(TipsenseError, match="width"):
+        GstSource("videotestsrc ! videoconvert")
+    # A failed start leaves no output file behind.
+    with pytest.raises(InputError):
+        run_live(run, str(tmp_path / "missing.mp4"), out=str(tmp_path / "p.csv"))
+    assert not list(tmp_path.glob("*p*.csv*"))
+
+
+@pytest.mark.skipif(shutil.which("gst-launch-1.0") is not None, reason="GStreamer is installed here")
+def test_missing_gstreamer_is_a_clear_error(run):
+    with pytest.raises(TipsenseError, match="gst-launch-1.0 not found"):
+        run_live(run, "videotestsrc ! video/x-raw,width=160,height=120")
+
+
+def test_cli_run_bad_model_folder_exits_non_zero(clip, tmp_path):
+    (tmp_path / "m").mkdir()
+    r = CliRunner().invoke(app, ["run", "--model", str(tmp_path / "m"), "--source", str(clip)])
+    assert r.exit_code != 0 and "model.json" in r.output
+
+
+def test_cli_ctrl_c_flushes_and_exits_zero(run, tmp_path):
+    long_clip = encode_clip(tmp_path / "long.mp4", moving_frames(150))  # 5 s at its own rate
+    out = tmp_path / "poses.csv"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [str(Path(sys.executable).parent / "tipsense"), "run", "--model", str(run), "--source", str(long_clip),
+           "--out", "-", "--out", str(out), "--threads", "1"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    first = p.stdout.readline()  # the stream has started
+    assert json.loads(first)["frame"] == 0
+    time.sleep(0.3)
+    p.send_signal(signal.SIGINT)
+    rest, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    recs = read_jsonl(first + rest)
+    stats = json.loads(err.strip().splitlines()[-1])["stats"]
+    assert stats["interrupted"] and 0 < stats["frames"] < 150
+    assert len(recs) == stats["frames"]
+    assert len(pd.read_csv(out)) == stats["frames"]  # the file was flushed and renamed into place
+
+
+def test_latest_slot_drop_and_block_modes():
+    s = LatestSlot(drop=True)
+    for i in range(5):
+        s.put(i)
+    assert s.get() == 4 and s.dropped == 4
+    b = LatestSlot(drop=False)
+    got = []
+
+    def consume():
+        while (x := b.get()) is not None:
+            got.append(x)
+            time.sleep(0.005)
+
+    th = threading.Thread(target=consume)
+    th.start()
+    for i in range(20):
+        b.put(i)
+    time.sleep(0.05)
+    b.close()
+    th.join(5)
+    assert got == list(range(20)) and b.dropped == 0
+
+
+def test_cli_run_stats_on_stderr_and_positions_on_stdout(run, clip):
+    r = CliRunner().invoke(app, ["run", "--model", str(run), "--source", str(clip), "--fast", "--filter", "one-euro"])
+    assert r.exit_code == 0, r.output
+    lines = [json.loads(x) for x in r.stdout.splitlines() if x.strip()]
+    assert len(lines) == N
+    assert Path(str(clip)).is_file()  # the input is never touched
