@@ -71,3 +71,22 @@ def make_model_folder(
     }
     save_model(run, model, meta)
     return run
+
+
+_TRAINED: dict[str, Path] = {}
+
+
+def trained_run(tmp_path_factory, study: Path) -> Path:
+    """A model trained for a few epochs on the tiny simulated study (prepared at 64x64), made once
+    per test process and shared by the deployment tests that need a model that has learned."""
+    key = str(study)
+    if key not in _TRAINED:
+        from tipsense.prepare.build import prepare_dataset
+        from tipsense.train import train
+
+        root = tmp_path_factory.mktemp("trained")
+        prepare_dataset([study], root / "dataset", size=INPUT, progress=False, threads=1)
+        train(root / "dataset", root / "run", model="simplecnnmini", split="frame", jitter=0.0, epochs=8,
+              seed=0, device="cpu", progress=False)
+        _TRAINED[key] = root / "run"
+    return _TRAINED[key]

@@ -184,3 +184,26 @@ def test_filters_by_name_and_chain():
     c(np.zeros(3), 0.0)
     c.reset()
     assert len(c) == 1
+
+
+@pytest.mark.slow
+def test_estimator_equals_evaluation_on_the_same_frames(tmp_path_factory, tiny_study):
+    """The estimator on decoded camera frames gives what evaluation gives on the dataset cache."""
+    from deploy_helpers import decode_clip, trained_run
+
+    from tipsense.evaluate import predict_dataset
+
+    run = trained_run(tmp_path_factory, tiny_study)
+    df = predict_dataset(run, split="test")
+    assert len(df) > 20
+    with TipEstimator.load(run) as est, TipEstimator.load(run, backend="onnxruntime", threads=1) as rt:
+        for traj, part in df.groupby("trajectory"):
+            frames = decode_clip(tiny_study / traj / "cam0.mp4")  # raw 160x120 camera frames
+            picked = [frames[i] for i in part["frame_index"]]
+            want = part[["px", "py", "pz"]].to_numpy()
+            np.testing.assert_allclose(est.estimate_batch(picked), want, atol=1e-4, rtol=0)
+            for k in range(0, len(picked), 7):
+                np.testing.assert_allclose(est.estimate(picked[k]).xyz, want[k], atol=1e-4, rtol=0)
+            np.testing.assert_allclose(rt.estimate_batch(picked), want, atol=1e-3, rtol=0)
+    # ...and the model has learned: predictions follow the truth.
+    assert np.corrcoef(df["x"], df["px"])[0, 1] > 0.9

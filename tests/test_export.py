@@ -1,5 +1,5 @@
 """ONNX export: a checked opset-13 graph with a static input, its metadata stating how to feed it,
-and ONNX Runtime equal to PyTorch within 1e-3 mm on frames decoded from an H.264 clip."""
+and ONNX Runtime equal to PyTorch within 1e-3 mm on simulator frames decoded from its H.264 video."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import onnx
 import pytest
-from deploy_helpers import INPUT, decode_clip, encode_clip, make_model_folder, moving_frames
+from deploy_helpers import INPUT, decode_clip, make_model_folder
 from typer.testing import CliRunner
 
 from tipsense.cli import app
@@ -19,10 +19,10 @@ from tipsense.export import OPSET, export_onnx
 
 
 @pytest.fixture(scope="module")
-def real_frames(tmp_path_factory):
-    """Frames as the camera path gives them: encoded to H.264 and decoded again."""
-    d = tmp_path_factory.mktemp("clip")
-    return decode_clip(encode_clip(d / "cam0.mp4", moving_frames(12)))
+def real_frames(tiny_study):
+    """Frames rendered by the simulator, as the camera path gives them: decoded from its H.264."""
+    frames = decode_clip(tiny_study / "s000" / "cam0.mp4")
+    return frames[:: max(1, len(frames) // 12)][:12]
 
 
 @pytest.fixture(scope="module")

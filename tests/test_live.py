@@ -196,3 +196,28 @@ def test_cli_run_stats_on_stderr_and_positions_on_stdout(run, clip):
     lines = [json.loads(x) for x in r.stdout.splitlines() if x.strip()]
     assert len(lines) == N
     assert Path(str(clip)).is_file()  # the input is never touched
+
+
+@pytest.mark.slow
+def test_run_on_simulated_video_tracks_the_truth(tmp_path_factory, tiny_study, tmp_path):
+    from deploy_helpers import trained_run
+
+    run = trained_run(tmp_path_factory, tiny_study)
+    video = tiny_study / "s001" / "cam0.mp4"
+    out = tmp_path / "poses.jsonl"
+    r = CliRunner().invoke(app, ["run", "--model", str(run), "--source", str(video), "--fast", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    recs = pd.DataFrame(read_jsonl(out.read_text()))
+    truth = pd.read_csv(tiny_study / "s001" / "truth" / "frames.csv")
+    truth = truth[truth["camera"] == "cam0"].set_index("frame_index")
+    assert list(recs["frame"]) == list(truth.index)  # one line per frame, in order
+    # The rig's (and simulator's) pts are stamped in whole milliseconds; truth keeps the exact time.
+    np.testing.assert_allclose(recs["t"], truth["t"], atol=1e-3)
+    flash = json.loads((tiny_study / "s001" / "truth" / "truth.json").read_text())["flash"]
+    keep = ((recs["t"] < flash["on_host_s"] - 0.1) | (recs["t"] > flash["off_host_s"] + 0.1)).to_numpy()
+    got = recs.loc[keep, ["x", "y", "z"]].to_numpy()
+    want = truth.loc[recs.loc[keep, "frame"], ["x", "y", "z"]].to_numpy()
+    assert keep.sum() > 50
+    assert np.corrcoef(got[:, 0], want[:, 0])[0, 1] > 0.95
+    rmse = np.sqrt(np.mean((got - want) ** 2, axis=0))
+    assert rmse[0] < 0.3 * want[:, 0].std() and rmse[2] < 0.5 * want[:, 2].std()
