@@ -7,3 +7,28 @@ from pathlib import Path
 import typer
 
 from .common import app, parse_size, print_json, user_errors  # noqa: F401
+
+
+@app.command()
+@user_errors
+def prepare(
+    sessions: list[Path] = typer.Argument(..., help="Raw session folders (or study folders holding them)."),
+    out: Path = typer.Option(..., "--out", help="Dataset folder to create; must not exist."),
+    tip: str = typer.Option("tip", help="Motive rigid body of the fingertip (default: session.json's, else 'tip')."),
+    base: str = typer.Option("base", help="Motive rigid body of the finger base (default: session.json's, else 'base')."),
+    offset: float = typer.Option(None, help="Clock offset in seconds, t_host = t_mocap + offset; skips flash sync."),
+    size: str = typer.Option("224x224", help="Image cache size WIDTHxHEIGHT (the training input size)."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON line."),
+    progress: bool = typer.Option(True, help="Show a progress bar."),
+):
+    """Turn raw sessions into a dataset: flash sync, mocap cleaning, labels, image cache."""
+    from ..prepare.build import prepare_dataset
+
+    summary = prepare_dataset(sessions, out, tip=tip, base=base, offset=offset, size=parse_size(size), progress=progress)
+    f = summary["frames"]
+    inv = ", ".join(f"{k} {v}" for k, v in f["invalid"].items())
+    typer.echo(f"{out}: {f['total']} frames, {f['valid']} valid, dropped: {inv}")
+    for sid, s in summary["sessions"].items():
+        typer.echo(f"  {sid}: offset {s['mocap_to_host_s']:+.4f} s ({s['method']}, confidence {s['confidence']:.2f}), {s['frames']['valid']}/{s['frames']['total']} frames valid")
+    if json_out:
+        print_json(summary)

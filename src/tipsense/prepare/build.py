@@ -202,33 +202,48 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
     result: dict = {
         "camera_flash_off_s": {c: f.off_s for c, f in cam_flash.items()},
         "camera_flash_on_s": {c: f.on_s for c, f in cam_flash.items()},
+        "camera_flash_off_bounds_s": {c: [f.off_lo_s, f.off_hi_s] for c, f in cam_flash.items()},
         "flash_drop_ratio": {c: f.drop_ratio for c, f in cam_flash.items()},
         "mocap_flash_off_s": None if mocap_flash is None else mocap_flash.off_s,
         "mocap_blackout_s": None if mocap_flash is None else [mocap_flash.start_s, mocap_flash.first_tracked_s],
         "mocap_blackout_ratio": None if mocap_flash is None else mocap_flash.ratio,
         "mocap_rate_hz": rate,
     }
+    lit = {c: f.lit for c, f in cam_flash.items()}
     if offset is not None:
         result.update(mocap_to_host_s=float(offset), method="given", confidence=1.0)
-        return result
+        return result, lit
     if errors:
         raise errors[0]
-    # Both cameras share the host clock: average their (sub-frame) flash ends.
-    t_cam_off = float(np.mean([f.off_s for f in cam_flash.values()]))
+    # Both cameras share the host clock and see the same flash: the light went off inside every
+    # camera's interval, and between the mocap's last blind and first tracked sample.
+    lo = max(f.off_lo_s for f in cam_flash.values())
+    hi = min(f.off_hi_s for f in cam_flash.values())
+    if lo > hi:  # the cameras disagree (jitter, read-out model): keep what any of them allows
+        lo = min(f.off_lo_s for f in cam_flash.values())
+        hi = max(f.off_hi_s for f in cam_flash.values())
+    t_cam_off = float(np.clip(np.mean([f.off_s for f in cam_flash.values()]), lo, hi))
     flash_offset = t_cam_off - mocap_flash.off_s
-    half = 0.5 * (mocap_flash.first_tracked_s - mocap_flash.last_untracked_s)
+    off_lo = lo - mocap_flash.first_tracked_s
+    off_hi = hi - mocap_flash.last_untracked_s
     result["flash_offset_s"] = flash_offset
-    # Refine within one mocap period either side; the flash alone is only good to +-half a period.
+    result["flash_offset_bounds_s"] = [off_lo, off_hi]
+    result["camera_flash_method"] = {c: f.method for c, f in cam_flash.items()}
+    half = 0.5 * (off_hi - off_lo)
+    # Refine over everything the flash allows (at least one mocap period either side), plus a
+    # little margin for camera timestamp jitter.
     feats, times = [], []
-    window = 1.0 / rate
+    window = max(half, 1.0 / rate) + 0.002
+    center = 0.5 * (off_lo + off_hi)
     for cam, st in streams.items():
         f = cam_flash[cam]
-        usable = (st.t > f.off_s + 2 * st.exposure_s) | (st.t + st.exposure_s < f.on_s - st.exposure_s)
+        usable = ~f.lit
+        usable[max(0, f.drop_frame - 1) : f.drop_frame + 3] = False
         if usable.sum() < 30:
             continue
         feats.append(sync.image_features(st.thumbs[usable]))
         times.append(st.t[usable])
-    ref = sync.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
+    ref = sync.refine_offset(times, feats, t_m, tip_B, center, window_s=window) if feats else None
     ratio = min(f.drop_ratio for f in cam_flash.values())
     flash_conf = float(1.0 - 1.0 / ratio) if np.isfinite(ratio) else 1.0
     if ref is not None and ref.sharpness > 0.02:
@@ -249,7 +264,7 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
             uncertainty_s=half,
             confidence=flash_conf * 0.5,
         )
-    return result
+    return result, lit
 
 
 # ---------------------------------------------------------------------------------------------
@@ -277,7 +292,7 @@ def _tip_in_base(ls: LoadedSession):
     return p_B, q_B, base, filled
 
 
-def _labels(ls, st: Stream, segments, t_m, sync_res, blackout) -> pd.DataFrame:
+def _labels(ls, st: Stream, segments, t_m, sync_res, blackout, lit) -> pd.DataFrame:
     off = sync_res["mocap_to_host_s"]
     tf = st.t - off
     p, q, inside = clean.resample(tf, segments)
@@ -289,11 +304,8 @@ def _labels(ls, st: Stream, segments, t_m, sync_res, blackout) -> pd.DataFrame:
     flash = np.zeros(st.t.size, dtype=bool)
     if blackout is not None:
         flash |= (tf > blackout[0]) & (tf < blackout[1])
-    on = sync_res["camera_flash_on_s"].get(st.camera)
-    offc = sync_res["camera_flash_off_s"].get(st.camera)
-    if on is not None:
-        # Any frame whose exposure saw the flash at all.
-        flash |= (st.t + st.exposure_s > on) & (st.t < offc)
+    if lit is not None:
+        flash |= lit  # any frame whose exposure saw the flash at all
     reason[flash] = "flash"
     valid = reason == ""
     p[~valid] = np.nan
@@ -437,7 +449,7 @@ def prepare_dataset(
                     fps_all.append(st.fps)
                 tip_B, q_B, base_pose, filled = _tip_in_base(ls)
                 t_m = ls.tip["t"].to_numpy()
-                sres = _sync(ls, streams, tip_B, offset)
+                sres, lit = _sync(ls, streams, tip_B, offset)
                 segments = clean.smooth_segments(t_m, tip_B, q_B)
                 run = None
                 if sres.get("mocap_blackout_s") is not None:
@@ -449,7 +461,7 @@ def prepare_dataset(
                 tdir.mkdir(parents=True)
                 frames = []
                 for cam, st in streams.items():
-                    df = _labels(ls, st, segments, t_m, sres, blackout)
+                    df = _labels(ls, st, segments, t_m, sres, blackout, lit.get(cam))
                     frames.append(df)
                     remux(ls.session.cameras[cam], tdir / f"{cam}.mp4", st.t)
                     first = cam == sorted(streams)[0]

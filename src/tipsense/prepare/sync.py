@@ -28,17 +28,6 @@ OFFSET_HINT = "give the clock offset by hand with --offset SECONDS (t_host = t_m
 
 
 @dataclass
-class CameraFlash:
-    """Where the flash sits in one camera stream (host clock, s)."""
-
-    off_s: float  # the light went off here (refined below one frame period)
-    on_s: float  # the light came on here
-    drop_frame: int  # the drop is between this frame and the next
-    drop_ratio: float  # flash drop / largest other drop (confidence)
-    fractions: dict = field(default_factory=dict)  # frame index -> lit fraction, around the edges
-
-
-@dataclass
 class MocapFlash:
     """Where the tracking blackout ends in the mocap stream (mocap clock, s)."""
 
@@ -54,6 +43,21 @@ class MocapFlash:
         return 0.5 * (self.last_untracked_s + self.first_tracked_s)
 
 
+@dataclass
+class CameraFlash:
+    """Where the flash sits in one camera stream (host clock, s)."""
+
+    off_s: float  # best estimate of when the light went off
+    off_lo_s: float  # it surely went off within [off_lo_s, off_hi_s]
+    off_hi_s: float
+    on_s: float  # when the light came on (frame resolution)
+    drop_frame: int  # the largest drop is between this frame and the next
+    drop_ratio: float  # flash drop / largest other drop (confidence)
+    lit: np.ndarray  # per frame: did its exposure see the flash at all
+    method: str  # "partial-frame" (sub-frame from a linear read-out) or "frame" (saturated)
+    fractions: dict = field(default_factory=dict)  # frame index -> lit fraction, where measured
+
+
 def _robust_sigma(x: np.ndarray) -> float:
     x = x[np.isfinite(x)]
     if x.size == 0:
@@ -61,44 +65,39 @@ def _robust_sigma(x: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(x - np.median(x))))
 
 
-def lit_fraction(thumb: np.ndarray, bright: np.ndarray, dark: np.ndarray) -> float:
-    """Fraction of a frame's exposure the flash was on, from its pixels against a bright and a
-    dark reference, using only pixels that clip in neither reference.
+def _linear(v: np.ndarray) -> np.ndarray:
+    """Undo a display gamma of 2.2 (what camera pipelines apply), so light adds linearly."""
+    return (np.clip(v, 0, 255) / 255.0) ** 2.2
 
-    With the flash on for a fraction f of the exposure, an unclipped pixel reads
-    f*bright + (1-f)*dark; pixels clipped in the bright reference would bias f toward 1 (the
-    whole saturated image looks 'fully lit' at any f), so they are left out.
+
+def lit_fraction(thumb: np.ndarray, bright: np.ndarray, dark: np.ndarray) -> float | None:
+    """Fraction of a frame's exposure the flash was on, from pixels that clip in neither reference.
+
+    With the flash on for a fraction f of the exposure a pixel collects f*bright + (1-f)*dark
+    light; after undoing the gamma that is linear in f. Pixels at or near clipping in the bright
+    reference would make any f look like 1, so they are left out; when too few pixels are left
+    (the flash saturates the whole image, as a flood light usually does) the answer is None:
+    the read-out no longer says how much of the exposure was lit.
     """
-    b = bright.astype(np.float64).ravel()
-    d = dark.astype(np.float64).ravel()
-    p = thumb.astype(np.float64).ravel()
-    use = (b < CLIP_LEVEL) & (d < CLIP_LEVEL) & (np.abs(b - d) > 2.0)
-    if use.sum() < 16:
-        # Everything saturates: fall back to the clip-aware count of bright pixels.
-        use = np.abs(b - d) > 2.0
-        if not use.any():
-            return float("nan")
-        thr = 0.5 * (b + d)
-        return float(np.mean(p[use] > thr[use]))
+    b, d, p = (_linear(a.astype(np.float64).ravel()) for a in (bright, dark, thumb))
+    use = (bright.ravel() < CLIP_LEVEL - 10) & (dark.ravel() < CLIP_LEVEL - 10) & (b - d > 0.01)
+    if use.mean() < 0.05 or use.sum() < 16:
+        return None
     db = b[use] - d[use]
     return float(np.clip(np.dot(p[use] - d[use], db) / np.dot(db, db), 0.0, 1.0))
 
 
-def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float, *, falling: bool) -> float:
-    """The edge time that best explains the lit fractions of the frames around it.
+def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
+    """The falling-edge time that best explains the lit fractions of the frames around it.
 
-    A frame exposed over [t, t+E] sees the light for clip((t_off - t)/E, 0, 1) of its exposure
-    (falling edge) or clip((t + E - t_on)/E, 0, 1) (rising edge). We search the edge on a fine
-    grid; where the fit is flat (the edge fell between two exposures) we take the middle of the
-    flat stretch.
+    A frame exposed over [t, t+E] sees the light for clip((t_off - t)/E, 0, 1) of its exposure.
+    We search on a fine grid; where the fit is flat (the edge fell between two exposures) we take
+    the middle of the flat stretch.
     """
     lo, hi = float(t.min()) - exposure_s, float(t.max()) + 2 * exposure_s
     grid = np.linspace(lo, hi, 4001)
-    if falling:
-        pred = np.clip((grid[:, None] - t[None, :]) / exposure_s, 0.0, 1.0)
-    else:
-        pred = np.clip((t[None, :] + exposure_s - grid[:, None]) / exposure_s, 0.0, 1.0)
-    err = np.nansum((pred - frac[None, :]) ** 2, axis=1)
+    pred = np.clip((grid[:, None] - t[None, :]) / exposure_s, 0.0, 1.0)
+    err = np.sum((pred - frac[None, :]) ** 2, axis=1)
     best = np.flatnonzero(err <= err.min() + 1e-12 + 1e-6 * err.min())
     return float(0.5 * (grid[best[0]] + grid[best[-1]]))
 
@@ -111,12 +110,16 @@ def find_camera_flash(
     *,
     where: str,
 ) -> CameraFlash:
-    """Find the flash end (largest drop in mean intensity) and its start in one camera stream.
+    """Find the flash end (largest drop in mean intensity) and the lit frames in one camera stream.
 
     ``levels`` is the mean intensity per frame, ``t`` each frame's exposure start (host s),
     ``thumbs`` small grey images of real pixels (no averaging, so clipping stays visible).
+    Returns the edge as an interval that surely holds it, and a best estimate inside it: below a
+    frame period when the partly lit frame can be read linearly, else the middle of that frame's
+    exposure (a saturated read-out only says the light went off while it was exposed).
     """
     levels = np.asarray(levels, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
     n = levels.size
     if n < 8:
         raise InputError(where, f"only {n} frames; too short to find the sync flash. {OFFSET_HINT}")
@@ -146,40 +149,56 @@ def find_camera_flash(
             f"({best:.1f}) and {j + 1} ({second:.1f}). {OFFSET_HINT}",
             frame=i + 1,
         )
-
-    # Reference levels: the median of a few surely-bright frames before the drop and surely-dark
-    # frames after it (frames i and i+1 may be partly lit).
+    # Reference levels: a few surely-bright frames before the drop, surely-dark ones after it
+    # (frames i and i+1 may be partly lit).
     b_idx = np.arange(max(0, i - 3), i)
     d_idx = np.arange(i + 2, min(n, i + 5))
     if b_idx.size == 0 or d_idx.size == 0:
         raise InputError(where, f"the sync flash is at the very edge of the video. {OFFSET_HINT}", frame=i)
+    bright_level = float(np.median(levels[b_idx]))
+    dark_level = float(np.median(levels[d_idx]))
+    scale = bright_level - dark_level
+    lf = (levels - dark_level) / scale  # monotone in the lit fraction, not linear in it
+
+    # Lit frames: the run around the drop whose level rises clearly above the dark level.
+    thr = max(0.01, 6.0 * sigma / scale)
+    lit_any = lf > thr
+    a = i
+    while a > 0 and lit_any[a - 1]:
+        a -= 1
+    b = i + 1
+    while b < n and lit_any[b]:
+        b += 1
+    lit = np.zeros(n, dtype=bool)
+    lit[a:b] = True
+
     bright = np.median(thumbs[b_idx], axis=0)
     dark = np.median(thumbs[d_idx], axis=0)
+    fractions = {}
     cand = np.array([i, i + 1])
-    frac = np.array([lit_fraction(thumbs[k], bright, dark) for k in cand])
-    off = _fit_edge(t[cand], frac, exposure_s, falling=True)
-    fractions = {int(k): float(f) for k, f in zip(cand, frac)}
-
-    # Flash start: the largest rise before the drop, refined the same way.
-    scale = levels[b_idx].mean() - levels[d_idx].mean()
-    before = diff[:i]
-    if before.size == 0 or before.max() <= 0.3 * scale:
-        # Recording started with the light on.
-        on = float(t[0])
+    frac = [lit_fraction(thumbs[k], bright, dark) for k in cand]
+    if all(f is not None for f in frac):
+        fractions = {int(k): float(f) for k, f in zip(cand, frac)}
+        off = _fit_edge(t[cand], np.array(frac), exposure_s)
+        # The gamma model of the read-out may be off; keep a margin of a tenth of the exposure.
+        lo, hi = off - 0.1 * exposure_s, off + 0.1 * exposure_s
+        method = "partial-frame"
     else:
-        r = int(np.argmax(before))
-        b2 = np.arange(r + 2, min(i, r + 5))
-        d2 = np.arange(max(0, r - 3), r)
-        if b2.size and d2.size:
-            bright2 = np.median(thumbs[b2], axis=0)
-            dark2 = np.median(thumbs[d2], axis=0)
-            cand2 = np.array([r, r + 1])
-            frac2 = np.array([lit_fraction(thumbs[k], bright2, dark2) for k in cand2])
-            on = _fit_edge(t[cand2], frac2, exposure_s, falling=False)
-            fractions.update({int(k): float(f) for k, f in zip(cand2, frac2)})
+        # Saturated: frame i+1 lit at all means the edge fell inside its exposure; else inside
+        # frame i's exposure if it looks partly lit; else between the two exposures.
+        if lit[i + 1]:
+            lo, hi = t[i + 1], t[i + 1] + exposure_s
+        elif lf[i] < 0.97:
+            lo, hi = t[i], t[i] + exposure_s
         else:
-            on = float(t[r + 1])
-    return CameraFlash(off_s=off, on_s=min(on, off), drop_frame=i, drop_ratio=float(ratio), fractions=fractions)
+            lo, hi = min(t[i] + exposure_s, t[i + 1]), t[i + 1]
+        off = 0.5 * (lo + hi)
+        method = "frame"
+    on = float(t[a]) if a > 0 else float(t[0])
+    return CameraFlash(
+        off_s=float(off), off_lo_s=float(lo), off_hi_s=float(hi), on_s=min(on, float(off)), drop_frame=i,
+        drop_ratio=float(ratio), lit=lit, method=method, fractions=fractions,
+    )
 
 
 def runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -255,18 +274,6 @@ def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
     return u[:, :k] * s[:k]
 
 
-def _pose_design(p: np.ndarray) -> np.ndarray:
-    """Quadratic polynomial in the tip position: images are a smooth, not linear, function of pose."""
-    p = (p - p.mean(axis=0)) / (p.std(axis=0) + 1e-9)
-    cols = [np.ones(len(p))]
-    for i in range(p.shape[1]):
-        cols.append(p[:, i])
-    for i in range(p.shape[1]):
-        for j in range(i, p.shape[1]):
-            cols.append(p[:, i] * p[:, j])
-    return np.stack(cols, axis=1)
-
-
 @dataclass
 class Refinement:
     offset_s: float
@@ -274,6 +281,13 @@ class Refinement:
     residual: np.ndarray
     sharpness: float  # (edge residual - minimum) / minimum: how clearly the curve has a minimum
     n_frames: int
+
+
+# Neighbours in image space that vote on a frame's pose, and how far apart in time a neighbour
+# must be (a frame's own temporal neighbours look alike and move alike for any offset, so they
+# say nothing about it).
+REFINE_K = 5
+REFINE_MIN_DT_S = 0.3
 
 
 def refine_offset(
@@ -288,12 +302,17 @@ def refine_offset(
 ) -> Refinement | None:
     """Pick the offset (within offset0 +- window) under which the tip pose best explains the images.
 
-    The image is an instantaneous function of the pose, so with the right offset a smooth map
-    from pose to image features fits best; a wrong offset pairs each image with a stale pose and
-    adds a residual that grows with tip speed. Per camera we regress the features on a quadratic
-    in the tip position (interpolated at each frame's mocap time) and sum the residuals.
-    Returns None when too few usable frames or too little motion to say anything.
+    The image is an instantaneous function of the pose, so frames that look alike must have the
+    same pose. For each frame we take its nearest neighbours in image-feature space among frames
+    from other moments of the take (another pass through the same pose, often moving the other
+    way); a wrong offset pairs every image with a pose shifted along its own velocity, which
+    makes look-alike frames disagree. The residual is the leave-one-out nearest-neighbour
+    prediction error of the tip position (interpolated at each frame's mocap time), summed over
+    cameras. It assumes nothing about how the image depends on pose, only that it does.
+    Returns None when too few usable frames.
     """
+    from scipy.spatial import cKDTree
+
     grid = offset0 + np.arange(-window_s, window_s + step_s / 2, step_s)
     tracked = np.all(np.isfinite(tip_pos), axis=1)
     total = np.zeros(grid.size)
@@ -305,20 +324,22 @@ def refine_offset(
         ok &= _tracked_between(mocap_t, tracked, th - grid[-1], th - grid[0])
         if ok.sum() < 30:
             continue
-        f_ok = f[ok] - f[ok].mean(axis=0)
-        fs = f_ok / (f_ok.std(axis=0) + 1e-9)
-        th_ok = th[ok]
-        good = tracked
+        th_ok, f_ok = th[ok], f[ok]
+        kq = min(th_ok.size, 8 * REFINE_K + 1)
+        _, nb = cKDTree(f_ok).query(f_ok, k=kq)
+        far = np.abs(th_ok[nb] - th_ok[:, None]) >= REFINE_MIN_DT_S
+        # The first REFINE_K far-enough neighbours of each frame (frames without enough drop out).
+        pick = far & (np.cumsum(far, axis=1) <= REFINE_K)
+        rows = pick.sum(axis=1) == REFINE_K
+        if rows.sum() < 30:
+            continue
+        nb_idx = nb[rows][pick[rows]].reshape(-1, REFINE_K)
         for g, o in enumerate(grid):
             tm = th_ok - o
-            p = np.stack([np.interp(tm, mocap_t[good], tip_pos[good, c]) for c in range(3)], axis=1)
-            if np.ptp(p, axis=0).max() < 1e-6:
-                return None
-            a = _pose_design(p)
-            coef, *_ = np.linalg.lstsq(a, fs, rcond=None)
-            total[g] += float(np.sum((fs - a @ coef) ** 2))
-        used += th_ok.size
-    if used == 0:
+            p = np.stack([np.interp(tm, mocap_t[tracked], tip_pos[tracked, c]) for c in range(3)], axis=1)
+            total[g] += float(np.sum((p[rows] - p[nb_idx].mean(axis=1)) ** 2))
+        used += int(rows.sum())
+    if used == 0 or total.max() <= 0:
         return None
     g = int(np.argmin(total))
     best = float(grid[g])
