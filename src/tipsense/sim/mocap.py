@@ -30,12 +30,21 @@ def untracked_mask(n: int, rng: np.random.Generator, *, dropout_rate: float, gap
     """Which of ``n`` samples one rigid body loses: isolated single-sample dropouts (probability
     ``dropout_rate`` per sample) plus longer gaps starting with probability ``gap_rate`` per sample and
     lasting ``gap_length`` samples on average (uniform in gap_length +- a third, at least 2)."""
-    lost = rng.random(n) < dropout_rate
+    drop = rng.random(n) < dropout_rate
     starts = np.flatnonzero(rng.random(n) < gap_rate)
     spread = max(1, gap_length // 3)
-    lengths = rng.integers(max(2, gap_length - spread), max(2, gap_length - spread) + 2 * spread + 1, len(starts))
+    lo = max(2, gap_length - spread)
+    lengths = rng.integers(lo, lo + 2 * spread + 1, len(starts))
+    lost = np.zeros(n, bool)
     for s, length in zip(starts, lengths):
         lost[s : s + length] = True
+    # a dropout is one lost sample between tracked ones; neighbours of a gap or of another dropout
+    # would merge into a longer gap, so they are not drawn as dropouts
+    near = np.zeros(n + 2, bool)
+    near[:-2] |= lost | drop
+    near[2:] |= lost | drop
+    drop &= ~near[1:-1] & ~lost
+    lost |= drop
     return lost
 
 

@@ -13,7 +13,6 @@ import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.ndimage import zoom
 
 from .kinematics import Build, arc_point, shape
 
@@ -27,7 +26,8 @@ SLIT_LENGTH_MM = 4.6
 SLIT_WIDTH_MM = 0.75
 SLIT_SLANT_DEG = 38.0
 SOLID_END_MM = 13.0  # solid ring at each end of the tube, with a few round holes
-LED_D0_MM = 14.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
+LED_D0_MM = 20.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
+TONE_GAIN = 8.0  # exposure: linear radiance -> sensor signal before the tone curve
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class Look:
     flicker_phase: float = 0.0
     led_power: float = 1.0
     exposure_s: float = 0.02
-    noise: float = 0.012  # sensor read noise in linear units
+    noise: float = 0.0004  # sensor read noise, linear units (shows mostly in the shadows after the tone curve)
     marker: bool = True
     dirt_seed: int = 0
 
@@ -91,18 +91,20 @@ def _trace_level(build: Build, cam: str, bend_deg: float, rays_cam: np.ndarray) 
     ox, oy = build.cam_offset_mm
     p0 = np.array([ex, y_t, ez]) + ox * N + oy * Y
     t = np.zeros(len(d))
-    for _ in range(90):
-        p = p0 + t[:, None] * d
-        X, Yp, Z = p[:, 0], p[:, 1] - y_t, p[:, 2]
-        dx = R - X
-        rho = np.hypot(dx, Z)
-        dr = R - rho
-        dist = np.hypot(dr, Yp)
+    active = np.arange(len(d))
+    for _ in range(120):  # sphere tracing; converged rays drop out of the active set
+        da = d[active]
+        ta = t[active]
+        X = p0[0] + ta * da[:, 0]
+        Yp = p0[1] - y_t + ta * da[:, 1]
+        Z = p0[2] + ta * da[:, 2]
+        dist = np.hypot(R - np.hypot(R - X, Z), Yp)
         sdf = np.minimum(r_in - dist, Z)
-        step = np.where(sdf > 2e-3, sdf, 0.0)
-        if not step.any():
+        go = sdf > 2e-3
+        t[active[go]] = ta[go] + sdf[go]
+        active = active[go]
+        if not len(active):
             break
-        t += step
     p = p0 + t[:, None] * d
     X, Yp, Z = p[:, 0], p[:, 1] - y_t, p[:, 2]
     dx = R - X
@@ -128,6 +130,20 @@ def hit_maps(build: Build, cam: str, width: int, height: int) -> np.ndarray:
     rays = _camera_rays(width, height, mw, mh, build)
     out = np.stack([_trace_level(build, cam, b, rays).reshape(8, mh, mw) for b in BEND_LEVELS_DEG])
     return out.astype(np.float32)
+
+
+def _axis_weights(n_out: int, n_in: int):
+    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
+    i0 = np.minimum(x.astype(int), n_in - 2)
+    return i0, (x - i0).astype(np.float32)
+
+
+def _upsample(fields: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Bilinear, pixel-centre aligned upsampling of (C, mh, mw) maps to (C, h, w)."""
+    y0, wy = _axis_weights(h, fields.shape[1])
+    x0, wx = _axis_weights(w, fields.shape[2])
+    rows = fields[:, y0, :] * (1 - wy)[None, :, None] + fields[:, y0 + 1, :] * wy[None, :, None]
+    return rows[:, :, x0] * (1 - wx) + rows[:, :, x0 + 1] * wx
 
 
 def _smooth_mask(sd, fw):
@@ -161,12 +177,12 @@ def _wall_texture(v, alpha, fw, build: Build, cam: str, twist_deg: float, look: 
         slit = np.maximum(slit, _smooth_mask(hd, fw))
     rng = np.random.default_rng(look.dirt_seed)
     dirt = np.zeros_like(v)
-    for _ in range(6):  # blotchy dirt: a few random plane waves on the unrolled tube
+    for _ in range(4 if look.wear > 0.02 else 0):  # blotchy dirt: a few random plane waves on the unrolled tube
         k = rng.integers(1, 6)
         fv = rng.uniform(0.03, 0.15)
         dirt += np.cos(k * alpha + 2 * np.pi * fv * v + rng.uniform(0, 2 * np.pi))
     dirt = np.clip(dirt / 3, 0, 1) ** 2
-    albedo = 0.055 + 0.05 * look.wear + 0.10 * look.wear * dirt
+    albedo = 0.03 + 0.03 * look.wear + 0.07 * look.wear * dirt
     albedo = albedo * (1 + 0.12 * np.cos(2 * np.pi * v / 0.5) * (1 - np.clip(fw / 0.4, 0, 1)))  # print layers
     slit = slit * (1 - 0.45 * look.wear * (0.5 + dirt))  # dirt and debris clog the slits
     return slit, albedo
@@ -190,8 +206,7 @@ class CameraRenderer:
         vignette = (np.cos(np.clip(r, 0, 1.45)) ** 2).ravel()
         pix_angle = 1.0 / f
         for i, bend in enumerate(BEND_LEVELS_DEG):
-            full = zoom(maps[i], (1, h / mh, w / mw), order=1, mode="nearest", grid_mode=True)
-            full = full.reshape(8, -1)
+            full = _upsample(maps[i], h, w).reshape(8, -1)
             is_base, v, ca, sa, dist, ci, bu, bv = full
             alpha = np.arctan2(sa, ca)
             _, _, twist = shape(bend, build)
@@ -209,13 +224,15 @@ class CameraRenderer:
             self.base_uv.append(np.stack([bu[sel], bv[sel]]).astype(np.float32))
             self.base_light.append((light[sel] * is_base[sel]).astype(np.float32))
         rng = np.random.default_rng(seed)
-        self._noise = rng.normal(0, look.noise, (12, h, w, 3)).astype(np.float32)
+        self._noise = (rng.normal(0, look.noise, (12, 3, h * w)) * (4095 / 4)).astype(np.float32)
         self._rng = rng
         x = np.linspace(0, 4, 4096)
-        self._lut = np.round(255 * (1 - np.exp(-x * 3.2)) ** (1 / 2.2)).astype(np.uint8)
+        y = 1 - np.exp(-x * TONE_GAIN)  # soft highlight roll-off, then the sRGB curve of the ISP
+        y = np.where(y <= 0.0031308, 12.92 * y, 1.055 * y ** (1 / 2.4) - 0.055)
+        self._lut = np.round(255 * y).astype(np.uint8)
         self._lut_scale = 4095 / 4
         self._socket_sign = 1.0 if cam == "cam0" else -1.0  # the sockets counter-rotate
-        self._buf = np.empty((h, w, 3), np.float32)
+        self._buf = np.empty((3, h * w), np.float32)
 
     def _base_albedo(self, uv: np.ndarray, socket_deg: float) -> np.ndarray:
         a = np.radians(socket_deg) * self._socket_sign
@@ -228,7 +245,7 @@ class CameraRenderer:
         for sx in (-7.0, 7.0):
             alb[np.hypot(u, v - sx) < 1.3] = 0.02  # screw holes
         if self.look.marker:
-            alb[r < 5.0] = 0.9  # white cardboard disc
+            alb[r < 6.5] = 0.9  # white cardboard disc
         return alb * (1 - 0.3 * self.look.wear) + 0.05 * self.look.wear
 
     def render(self, bend_deg: float, socket_deg: float, *, flicker: float = 1.0, flash: float = 0.0) -> np.ndarray:
@@ -243,15 +260,19 @@ class CameraRenderer:
             if wt > 0 and len(self.base_idx[i]):
                 wall[self.base_idx[i]] += wt * self.base_light[i] * self._base_albedo(self.base_uv[i], socket_deg)
         look = self.look
-        amb = np.asarray(look.ambient_rgb, np.float32) * (look.ambient * flicker * 1.4 + flash * 6.0)
-        buf = self._buf
-        np.multiply(wall.reshape(h, w, 1), np.float32(1.0), out=buf)
-        buf += leak.reshape(h, w, 1) * amb
+        k = np.float32(self._lut_scale)
+        amb = np.asarray(look.ambient_rgb, np.float32) * np.float32(k * (look.ambient * flicker * 0.35 + flash * 3.0))
+        buf = self._buf  # planar (3, h*w): contiguous per-channel passes are much faster than HxWx3
+        wall *= k
         if flash > 0:
-            buf += np.float32(flash * 0.9)  # the flood light also shines through the thin wall
+            wall += np.float32(flash * 0.9 * k)  # the flood light also shines through the thin wall
+        for c in range(3):
+            np.multiply(leak, amb[c], out=buf[c])
+            buf[c] += wall
         buf += self._noise[self._rng.integers(len(self._noise))]
-        idx = np.clip(buf * self._lut_scale, 0, 4095).astype(np.int32)
-        return self._lut[idx]
+        np.clip(buf, 0, 4095, out=buf)
+        planes = self._lut[buf.astype(np.uint16)]
+        return np.stack([planes[0], planes[1], planes[2]], axis=-1).reshape(h, w, 3)
 
 
 def flicker_factor(t: np.ndarray, look: Look) -> np.ndarray:

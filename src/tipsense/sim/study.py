@@ -33,7 +33,7 @@ def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
         flicker_phase=float(rng.uniform(0, 2 * np.pi)),
         led_power=float(rng.uniform(0.85, 1.15)),
         exposure_s=float(np.round(rng.uniform(0.008, 0.03), 4)),
-        noise=float(rng.uniform(0.008, 0.02)),
+        noise=float(rng.uniform(0.0002, 0.0007)),
         marker=marker,
         dirt_seed=int(rng.integers(2**31)),
     )

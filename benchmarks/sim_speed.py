@@ -1,0 +1,64 @@
+"""Simulator speed: camera frames rendered AND H.264-encoded per second on one core at 480x360.
+
+Prints human-readable lines, then one JSON line. The baseline in the same process is encoding
+alone (a constant frame), so the ratio shows what the renderer costs on top of the encoder.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+
+def main(n_frames: int = 300, size=(480, 360)) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from tipsense.io.videowrite import VideoWriter
+    from tipsense.sim.kinematics import draw_build
+    from tipsense.sim.renderer import CameraRenderer, Look
+
+    build = draw_build(np.random.default_rng(0), "A")
+    t0 = time.perf_counter()
+    ren = CameraRenderer(build, "cam0", size, Look(ambient=0.4), seed=0)
+    setup_s = time.perf_counter() - t0
+    bends = 35 + 30 * np.sin(np.linspace(0, 6 * np.pi, n_frames))
+    with tempfile.TemporaryDirectory() as tmp:
+        frame = ren.render(20.0, 40.0)
+        t0 = time.perf_counter()
+        with VideoWriter(Path(tmp) / "enc.mp4", *size, 30) as vw:
+            for k in range(n_frames):
+                vw.write(frame, k / 30)
+        enc_fps = n_frames / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        for k in range(n_frames):
+            ren.render(bends[k], 2 * bends[k])
+        render_fps = n_frames / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        with VideoWriter(Path(tmp) / "sim.mp4", *size, 30) as vw:
+            for k in range(n_frames):
+                vw.write(ren.render(bends[k], 2 * bends[k], flicker=1.0), k / 30)
+        fps = n_frames / (time.perf_counter() - t0)
+    print(f"renderer setup (hit maps + textures, one camera): {setup_s:.2f} s")
+    print(f"encode only (baseline): {enc_fps:.1f} frames/s")
+    print(f"render only: {render_fps:.1f} frames/s")
+    print(f"render + encode: {fps:.1f} frames/s at {size[0]}x{size[1]} on one core (target >= 100)")
+    print(f"render+encode / encode-only ratio: {fps / enc_fps:.2f}")
+    out = {"benchmark": "sim_speed", "width": size[0], "height": size[1], "frames": n_frames,
+           "fps_render_encode": round(fps, 1), "fps_render": round(render_fps, 1),
+           "fps_encode_baseline": round(enc_fps, 1), "ratio_vs_encode": round(fps / enc_fps, 3),
+           "setup_s": round(setup_s, 2), "target_fps": 100}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 300)
