@@ -26,8 +26,8 @@ SLIT_LENGTH_MM = 4.6
 SLIT_WIDTH_MM = 0.75
 SLIT_SLANT_DEG = 38.0
 SOLID_END_MM = 13.0  # solid ring at each end of the tube, with a few round holes
-LED_D0_MM = 20.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
-TONE_GAIN = 8.0  # exposure: linear radiance -> sensor signal before the tone curve
+LED_D0_MM = 15.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
+TONE_GAIN = 12.0  # exposure: linear radiance -> sensor signal before the tone curve
 
 
 @dataclass(frozen=True)
@@ -182,7 +182,7 @@ def _wall_texture(v, alpha, fw, build: Build, cam: str, twist_deg: float, look: 
         fv = rng.uniform(0.03, 0.15)
         dirt += np.cos(k * alpha + 2 * np.pi * fv * v + rng.uniform(0, 2 * np.pi))
     dirt = np.clip(dirt / 3, 0, 1) ** 2
-    albedo = 0.03 + 0.03 * look.wear + 0.07 * look.wear * dirt
+    albedo = 0.02 + 0.02 * look.wear + 0.05 * look.wear * dirt
     albedo = albedo * (1 + 0.12 * np.cos(2 * np.pi * v / 0.5) * (1 - np.clip(fw / 0.4, 0, 1)))  # print layers
     slit = slit * (1 - 0.45 * look.wear * (0.5 + dirt))  # dirt and debris clog the slits
     return slit, albedo
@@ -261,7 +261,7 @@ class CameraRenderer:
                 wall[self.base_idx[i]] += wt * self.base_light[i] * self._base_albedo(self.base_uv[i], socket_deg)
         look = self.look
         k = np.float32(self._lut_scale)
-        amb = np.asarray(look.ambient_rgb, np.float32) * np.float32(k * (look.ambient * flicker * 0.35 + flash * 3.0))
+        amb = np.asarray(look.ambient_rgb, np.float32) * np.float32(k * (look.ambient * flicker * 0.2 + flash * 2.0))
         buf = self._buf  # planar (3, h*w): contiguous per-channel passes are much faster than HxWx3
         wall *= k
         if flash > 0:
