@@ -363,9 +363,9 @@ def remux(src, dst: Path, times: np.ndarray) -> None:
     ) as out:
         s_in = inp.streams.video[0]
         s_out = out.add_stream_from_template(s_in)
-        if raw:
-            tb = Fraction(1, 90000)
-            s_out.time_base = tb
+        # Keep the source's time base so every pts (the host-clock exposure start) survives exactly.
+        tb = Fraction(1, 90000) if raw or s_in.time_base is None else s_in.time_base
+        s_out.time_base = tb
         i = 0
         for pkt in inp.demux(s_in):
             if pkt.size == 0:
