@@ -129,6 +129,9 @@ def test_bad_inputs_are_clear_errors(run, clip, tmp_path):
     assert parse_udp("udp://[::1]:5005") == ("::1", 5005)
     with pytest.raises(TipsenseError, match="width"):
         GstSource("videotestsrc ! videoconvert")
+    jetson = GstSource("nvarguscamerasrc ! video/x-raw(memory:NVMM),width=480,height=360,framerate=30/1 ! nvvidconv")
+    assert (jetson.width, jetson.height) == (480, 360)
+    assert jetson.pipeline.endswith("! videoconvert ! video/x-raw,format=RGB,width=480,height=360 ! fdsink fd=1")
     # A failed start leaves no output file behind.
     with pytest.raises(InputError):
         run_live(run, str(tmp_path / "missing.mp4"), out=str(tmp_path / "p.csv"))

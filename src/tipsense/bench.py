@@ -218,7 +218,7 @@ def run_bench(
     """
     import torch
 
-    from .errors import TipsenseError
+    from .errors import InputError, TipsenseError
     from .models import MODELS
 
     models = models or list(MODELS)
@@ -236,12 +236,23 @@ def run_bench(
         clip_kind = "given"
         if clip is None:
             clip, clip_kind = make_clip(tmp / "clip")
+        else:
+            clip = Path(clip)
+            if not clip.is_file():
+                raise InputError(clip, "no such video file to benchmark decoding on")
+        import av
+
+        with av.open(str(clip)) as c:
+            st = c.streams.video[0]
+            clip_info = {"kind": clip_kind, "width": st.width, "height": st.height, "codec": st.codec_context.name}
         paths = {}
         for m in models:
             if m.lower() in MODELS and not Path(m).exists():
                 paths[m.lower()] = _random_model(m.lower(), tmp / "models", clip)
-            else:
+            elif Path(m).exists():
                 paths[Path(m).name] = Path(m)
+            else:
+                raise TipsenseError(f"{m!r}: neither an architecture ({', '.join(MODELS)}) nor a model folder / .onnx file")
         configs = []
         for name, path in paths.items():
             for device in devices:
@@ -286,7 +297,7 @@ def run_bench(
     return {
         "results": results,
         "machine": machine(),
-        "clip": {"kind": clip_kind, "width": CLIP_SIZE[0], "height": CLIP_SIZE[1], "codec": "h264"},
+        "clip": clip_info,
         "ratios": ratios,
     }
 
@@ -313,3 +324,41 @@ def format_table(result: dict[str, Any]) -> list[str]:
         r = rat["torch_over_onnxruntime_1thread"]
         lines.append(f"{name}: torch / onnxruntime at 1 thread (p50): " + ", ".join(f"{k} {v}x" for k, v in r.items()))
     return lines
+
+
+def compare_backends(path: Path, clip: Path, *, n_frames: int = 300, threads: int = 1) -> dict[str, Any]:
+    """Torch eager vs ONNX Runtime on literally the same frames: each frame is decoded once and
+    handed to both estimators in turn (alternating which goes first), so load changes on a shared
+    machine hit both alike. Returns p50/p95 per stage per backend and the torch/ORT ratios."""
+    ests = {b: TipEstimator.load(path, backend=b, threads=threads) for b in BACKENDS}
+    src = _Clip(clip, threads)
+    stages = {b: {"decode": [], "preprocess": [], "inference": [], "estimate": [], "total": []} for b in BACKENDS}
+    try:
+        image, _ = src.next()
+        first = {b: round(e.estimate(image).latency_ms, 4) for b, e in ests.items()}
+        for i in range(n_frames):
+            image, dec = src.next()
+            for b in BACKENDS if i % 2 == 0 else BACKENDS[::-1]:
+                e = ests[b].estimate(image)
+                s = stages[b]
+                s["decode"].append(dec)
+                s["preprocess"].append(e.preprocess_ms)
+                s["inference"].append(e.inference_ms)
+                s["estimate"].append(e.latency_ms)
+                s["total"].append(dec + e.latency_ms)
+    finally:
+        src.close()
+        for e in ests.values():
+            e.close()
+    out: dict[str, Any] = {"threads": threads, "frames": n_frames, "first_call_ms": first}
+    for b in BACKENDS:
+        out[b] = {
+            "p50_ms": {k: _stats(v, 50) for k, v in stages[b].items()},
+            "p95_ms": {k: _stats(v, 95) for k, v in stages[b].items()},
+            "fps": round(1000.0 / float(np.mean(stages[b]["total"])), 2),
+        }
+    out["ratio"] = {
+        k: round(out["torch"]["p50_ms"][k] / out["onnxruntime"]["p50_ms"][k], 3)
+        for k in ("preprocess", "inference", "estimate", "total")
+    }
+    return out

@@ -82,6 +82,7 @@ def bench(
     threads: list[int] = typer.Option(None, "--threads", help="Thread counts; repeatable. Default: 1..number of cores."),
     frames: int = typer.Option(200, "--frames", help="Frames timed per configuration, after the first call."),
     device: list[str] = typer.Option(None, "--device", help="cpu, cuda; repeatable. Default: cpu, plus cuda when present."),
+    clip: Path = typer.Option(None, "--clip", help="Video to decode (default: a 2 s simulated 480x360 H.264 clip)."),
     as_json: bool = typer.Option(False, "--json", help="Print only the JSON object (still on the last line)."),
 ):
     """Per-stage latency (decode H.264, resize + normalise, inference, total) per model, backend, threads."""
@@ -94,6 +95,7 @@ def bench(
         n_frames=frames,
         devices=device or None,
         progress=not as_json,
+        clip=clip,
     )
     if not as_json:
         for line in format_table(result):
