@@ -38,6 +38,7 @@ def test_grid_features_shape_and_centroid():
     assert f.shape == (1, 54)
     assert f[0, 2] > 0.3  # centroid x offset of cell (0, 0) points right
     assert f[0, 5] == pytest.approx(0.2)  # bright fraction of that cell
+    np.testing.assert_allclose(grid_features(img // 2), f, atol=1e-5)  # lighting gain does not matter
 
 
 def test_servo_needs_servo_column(tmp_path):

@@ -20,10 +20,15 @@ _WERNER_MAX_TRAIN = 3000
 
 
 def grid_features(images: np.ndarray, grid: int = 3) -> np.ndarray:
-    """Six features per cell of a grid x grid partition of the grey image (Werner et al. 2020 style):
-    mean and std of intensity, intensity-weighted centroid offset from the cell centre (x, y, in
-    cell widths), and the fractions of dark (< 0.25) and bright (> 0.75) pixels."""
-    g = images.astype(np.float32).mean(axis=3) / 255.0  # (n, H, W)
+    """Six features per cell of a grid x grid partition of the grey image (Werner et al. 2020 style).
+
+    The grey image is first standardised per image (a non-learned preprocessing that removes the
+    global gain of the lighting). Per cell: mean and std of intensity, the intensity-weighted
+    centroid offset from the cell centre (x, y, in cell widths), and the fractions of dark
+    (< -1 std) and bright (> +1 std) pixels.
+    """
+    g = images.astype(np.float32).mean(axis=3)  # (n, H, W)
+    g = (g - g.mean((1, 2), keepdims=True)) / (g.std((1, 2), keepdims=True) + 1e-6)
     n, h, w = g.shape
     feats = []
     for i in range(grid):
@@ -32,10 +37,11 @@ def grid_features(images: np.ndarray, grid: int = 3) -> np.ndarray:
             ch, cw = c.shape[1:]
             yy = (np.arange(ch) + 0.5) / ch - 0.5
             xx = (np.arange(cw) + 0.5) / cw - 0.5
-            mass = c.sum((1, 2)) + 1e-6
+            pos = c - c.min((1, 2), keepdims=True)
+            mass = pos.sum((1, 2)) + 1e-6
             feats += [c.mean((1, 2)), c.std((1, 2)),
-                      (c.sum(1) * xx).sum(1) / mass, (c.sum(2) * yy).sum(1) / mass,
-                      (c < 0.25).mean((1, 2)), (c > 0.75).mean((1, 2))]
+                      (pos.sum(1) * xx).sum(1) / mass, (pos.sum(2) * yy).sum(1) / mass,
+                      (c < -1.0).mean((1, 2)), (c > 1.0).mean((1, 2))]
     return np.stack(feats, axis=1)
 
 
