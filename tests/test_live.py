@@ -224,3 +224,25 @@ def test_run_on_simulated_video_tracks_the_truth(tmp_path_factory, tiny_study, t
     assert np.corrcoef(got[:, 0], want[:, 0])[0, 1] > 0.95
     rmse = np.sqrt(np.mean((got - want) ** 2, axis=0))
     assert rmse[0] < 0.3 * want[:, 0].std() and rmse[2] < 0.5 * want[:, 2].std()
+
+
+def test_lost_camera_is_reopened_then_given_up(run, clip, tmp_path, capsys):
+    from tipsense.live import _AvSource
+
+    # A live source whose stream ends is a camera that went away: it must be reopened.
+    cam = tmp_path / "cam.mp4"
+    shutil.copy(clip, cam)
+    src = _AvSource(str(cam), live=True)
+    src.open()
+    stats = run_live(run, src, out="-", max_frames=2 * N + 3, reopen_s=2.0)
+    assert stats["reopened"] >= 2 and stats["frames"] == 2 * N + 3
+    assert len(read_jsonl(capsys.readouterr().out)) == 2 * N + 3
+
+    # A camera that does not come back: a clear error once reopen_s has passed.
+    src = _AvSource(str(cam), live=True)
+    src.open()
+    cam.unlink()
+    t0 = time.monotonic()
+    with pytest.raises(TipsenseError, match="camera lost"):
+        run_live(run, src, out="-", reopen_s=0.5)
+    assert time.monotonic() - t0 < 10

@@ -379,7 +379,7 @@ def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fa
 
 def run_live(
     model,
-    source: str,
+    source,
     *,
     out: str | list[str] = "-",
     fast: bool = False,
@@ -391,8 +391,9 @@ def run_live(
     max_frames: int | None = None,
     size: tuple[int, int] | None = None,
 ) -> dict[str, Any]:
-    """Stream tip positions for ``source`` through ``model`` (a model folder, an .onnx file or a
-    loaded TipEstimator) to every output in ``out``. Returns run statistics: frames (estimated),
+    """Stream tip positions for ``source`` (a spec for :func:`open_source`, or an opened source
+    object) through ``model`` (a model folder, an .onnx file or a loaded TipEstimator) to every
+    output in ``out``. Returns run statistics: frames (estimated),
     dropped (overwritten before estimation), corrupt (unreadable frames skipped), reopened,
     interrupted (Ctrl-C), seconds, fps."""
     from .estimator import TipEstimator
@@ -407,7 +408,10 @@ def run_live(
             sinks.append(make_sink(o))
         if ros2:
             sinks.append(_Ros2Sink(ros2))
-        src = open_source(source, size=size)
+        if isinstance(source, str):
+            src = open_source(source, size=size)
+        else:  # an already opened source object (open/frames/close/live), e.g. a custom camera
+            src, source = source, getattr(source, "spec", type(source).__name__)
     except BaseException:
         for s in sinks:
             s.close(ok=False)
