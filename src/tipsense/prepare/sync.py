@@ -98,7 +98,7 @@ def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
     grid = np.linspace(lo, hi, 4001)
     pred = np.clip((grid[:, None] - t[None, :]) / exposure_s, 0.0, 1.0)
     err = np.sum((pred - frac[None, :]) ** 2, axis=1)
-    best = np.flatnonzero(err <= err.min() + 1e-12 + 1e-6 * err.min())
+    best = np.flatnonzero(err <= err.min() + 1e-3)  # flat within read-out noise
     return float(0.5 * (grid[best[0]] + grid[best[-1]]))
 
 
