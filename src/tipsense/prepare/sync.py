@@ -266,12 +266,18 @@ def find_mocap_flash(
 
 
 def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
-    """Low-dimensional image features: the leading principal components of the thumbnails."""
+    """Low-dimensional image features: the leading principal components of the thumbnails.
+
+    A randomised SVD with a fixed seed (deterministic, and O(N*D*k) instead of a full SVD's
+    O(N*D*min(N, D)), which dominated prepare's run time).
+    """
+    from sklearn.utils.extmath import randomized_svd
+
     x = thumbs.reshape(len(thumbs), -1).astype(np.float64)
     x = x - x.mean(axis=0)
     k = int(max(1, min(k, x.shape[0] - 1, x.shape[1])))
-    u, s, _ = np.linalg.svd(x, full_matrices=False)
-    return u[:, :k] * s[:k]
+    u, s, _ = randomized_svd(x, n_components=k, n_iter=4, random_state=0)
+    return u * s
 
 
 @dataclass
