@@ -62,7 +62,7 @@ def _step(console: Console, n: int, total: int, text: str) -> float:
 
 
 def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
-    from .baselines import evaluate_baselines
+    from .baselines import evaluate_baseline
     from .bench import run_bench
     from .evaluate import evaluate_run, predict_dataset
     from .export import export_onnx
@@ -95,7 +95,9 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
 
     t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")
     metrics = evaluate_run(run, dataset)
-    baselines = evaluate_baselines(dataset, run, names=("mean", "werner"))
+    split = json.loads((run / "split.json").read_text())
+    # The baselines are fitted and judged on exactly the model's split.
+    baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed) for name in ("mean", "werner")}
     timings["evaluate"] = time.perf_counter() - t0
 
     t0 = _step(console, 5, total, "exporting to ONNX")
@@ -103,7 +105,6 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     timings["export"] = time.perf_counter() - t0
 
     t0 = _step(console, 6, total, "running the live estimator over a test trajectory's video")
-    split = json.loads((run / "split.json").read_text())
     test_traj = sorted(split["test"])[0]
     session_dir = study / test_traj
     live_out = out / "live.jsonl"

@@ -68,11 +68,30 @@ def _error_rows(metrics: dict, baselines: dict) -> list[list[object]]:
     return rows
 
 
+def _study_rows(out: Path, prep: dict) -> list[list[object]]:
+    rows = []
+    sessions = prep.get("sessions", {})
+    for truth_file in sorted((out / "study").glob("*/truth/truth.json")):
+        truth = json.loads(truth_file.read_text())
+        name = truth_file.parent.parent.name
+        sess, look = truth["session"], truth["session"]["look"]
+        got = sessions.get(name, {})
+        found = got.get("mocap_to_host_s")
+        frames = got.get("frames", {})
+        rows.append([
+            name, truth["build"]["name"], round(sess["wear"], 2), round(look["ambient"], 2),
+            round(look["mains_hz"], 2), sess["length_units"], round(truth["mocap_to_host_s"], 4),
+            "" if found is None else round(found, 4),
+            "" if found is None else round((found - truth["mocap_to_host_s"]) * 1000, 1),
+            f"{frames.get('valid', '?')}/{frames.get('total', '?')}",
+        ])
+    return rows
+
+
 def write_demo_report(out: Path, summary: dict, *, predictions: pd.DataFrame, live: pd.DataFrame, video: Path):
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
     doc = Document("tipsense demo report")
-    study = json.loads((out / "study" / "study.json").read_text()) if (out / "study" / "study.json").is_file() else {}
 
     cfg = summary["study"]
     doc.paragraph(
@@ -82,12 +101,18 @@ def write_demo_report(out: Path, summary: dict, *, predictions: pd.DataFrame, li
         "The model is trained on some trajectories and judged on whole trajectories it never saw."
     )
     doc.heading("Rig and study")
-    sessions = study.get("sessions", [])
-    if sessions:
-        keys = [k for k in ("name", "build", "wear", "lighting", "trajectory_kind") if k in sessions[0]]
-        doc.table(keys, [[s.get(k, "") for k in keys] for s in sessions])
-    prep = summary["prepare"]
-    doc.code(json.dumps(prep, indent=2, default=float)[:3000])
+    doc.paragraph(
+        "Each take is one session folder as a real rig writes it (cam0.mp4, cam1.mp4, a Motive CSV "
+        "export, servo.csv, session.json). The simulator also keeps its ground truth in truth/, "
+        "which `prepare` never reads; here it lets us check the flash synchronisation."
+    )
+    doc.table(["take", "build", "wear", "room light", "mains (Hz)", "mocap units", "true offset (s)",
+               "recovered (s)", "error (ms)", "valid frames"], _study_rows(out, summary["prepare"]))
+    fr = summary["prepare"].get("frames", {})
+    if fr:
+        reasons = ", ".join(f"{n} {why}" for why, n in fr.get("invalid", {}).items())
+        doc.paragraph(f"`prepare` kept {fr.get('valid')} of {fr.get('total')} camera frames as labelled samples "
+                      f"(dropped: {reasons}; `outside` = before the mocap started or after it stopped).")
     doc.image(_sample_frames(out / "study", plots / "sample_frames.png").relative_to(out),
               "Sample frames: several takes (build, lighting, wear), both cameras, mid-take")
 
