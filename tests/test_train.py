@@ -46,7 +46,7 @@ def test_run_folder_contents(run4, ds_path):
     m = pd.read_csv(run4 / "metrics.csv")
     assert list(m["epoch"]) == [1, 2, 3, 4]
     assert m["train_mse"].iloc[-1] < m["train_mse"].iloc[0]  # it learns
-    assert meta["training"]["best_epoch"] == int(m["val_loss"].idxmin()) + 1
+    assert meta["training"]["best_epoch"] == int(m["val_mse"].idxmin()) + 1
 
 
 def test_existing_out_is_refused(run4, ds_path):
@@ -87,7 +87,7 @@ def test_early_stopping_keeps_the_best(ds_path, tmp_path):
     s = train(ds_path, out, **{**KW, "epochs": 12, "patience": 1, "lr": 0.05})
     m = pd.read_csv(out / "metrics.csv")
     assert s["stopped_early"] and len(m) < 12
-    assert s["best_epoch"] == int(m["val_loss"].idxmin()) + 1 == len(m) - 1
+    assert s["best_epoch"] == int(m["val_mse"].idxmin()) + 1 == len(m) - 1
 
 
 def test_same_seed_same_model(ds_path, tmp_path):

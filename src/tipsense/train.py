@@ -1,6 +1,6 @@
 """Training: an explicit loop you can read top to bottom (``train_one_epoch``, ``evaluate``, ``train``).
 
-MSE on standardised targets, Adam, early stopping on the validation loss with a patience, the best
+MSE on standardised targets, Adam, early stopping on the validation MSE (mm²) with a patience, the best
 weights kept in ``model.safetensors``, the last epoch's weights and optimiser state in
 ``checkpoint.safetensors`` + ``checkpoint.json`` for ``--resume`` (no pickle anywhere).
 
@@ -343,7 +343,7 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
             norm = {"mean": None, "std": None}
         tm, ts = D.target_stats(ds, train_rows)
         targets = {"names": list(D.TARGETS), "units": "mm", "mean": tm, "std": ts}
-        history, state = [], {"epoch": 0, "best_val_loss": None, "best_epoch": None, "bad_epochs": 0}
+        history, state = [], {"epoch": 0, "best_val_mse": None, "best_epoch": None, "bad_epochs": 0}
         if main:
             write_text_atomic(work / "split.json", json.dumps(split_obj, indent=2) + "\n")
     rows = {p: D.split_rows(ds, split_obj, p) for p in ("train", "val", "test")}
@@ -403,18 +403,19 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
             rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"],
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
-            improved = state["best_val_loss"] is None or va["val_loss"] < state["best_val_loss"]
+            # early stopping on the validation MSE in mm² (the seed's figure), not on the standardised
+            # loss: an axis that barely moves (small std) would otherwise dominate with its noise
+            improved = state["best_val_mse"] is None or va["val_mse"] < state["best_val_mse"]
             if improved:
-                state.update(best_val_loss=va["val_loss"], best_epoch=epoch + 1, bad_epochs=0)
+                state.update(best_val_mse=va["val_mse"], best_epoch=epoch + 1, bad_epochs=0)
             else:
                 state["bad_epochs"] += 1
             state["epoch"] = epoch + 1
             stopped_early = state["bad_epochs"] >= config["patience"]
             if main:
                 meta["training"] = {"epochs_run": epoch + 1, "best_epoch": state["best_epoch"],
-                                    "best_val_loss": state["best_val_loss"], "best_val_mse_mm2":
-                                    min(h["val_mse"] for h in history if h["epoch"] == state["best_epoch"]),
-                                    "stopped_early": stopped_early, "world_size": world, "device": device.type}
+                                    "best_val_mse_mm2": state["best_val_mse"], "stopped_early": stopped_early,
+                                    "world_size": world, "device": device.type}
                 if improved:
                     _save_model_atomic(work, net, meta)
                 else:  # keep the best weights, but record how far training went
@@ -429,6 +430,6 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
                        description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
                                    f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")
     return {"run": str(out), "epochs_run": state["epoch"], "best_epoch": state["best_epoch"],
-            "best_val_loss": state["best_val_loss"], "stopped_early": stopped_early,
+            "best_val_mse": state["best_val_mse"], "stopped_early": stopped_early,
             "seconds": time.perf_counter() - t_all, "train_frames": int(len(rows["train"])),
             "history": history}

@@ -23,7 +23,7 @@ def train(
     camera: str = typer.Option("cam0", help="Which camera's frames to train on."),
     batch_size: int = typer.Option(32, help="Global batch size (split across ranks under torchrun)."),
     lr: float = typer.Option(1e-3, help="Adam learning rate."),
-    patience: int = typer.Option(8, help="Stop after this many epochs without a better validation loss."),
+    patience: int = typer.Option(8, help="Stop after this many epochs without a lower validation MSE (mm²)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint (its own config; new --epochs/--patience)."),
     device: str = typer.Option("auto", help="auto (CUDA when available), cpu, cuda or cuda:N."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON line."),
