@@ -202,6 +202,7 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
     result: dict = {
         "camera_flash_off_s": {c: f.off_s for c, f in cam_flash.items()},
         "camera_flash_on_s": {c: f.on_s for c, f in cam_flash.items()},
+        "camera_flash_on_bounds_s": {c: [f.on_lo_s, f.on_hi_s] for c, f in cam_flash.items()},
         "camera_flash_off_bounds_s": {c: [f.off_lo_s, f.off_hi_s] for c, f in cam_flash.items()},
         "flash_drop_ratio": {c: f.drop_ratio for c, f in cam_flash.items()},
         "mocap_flash_off_s": None if mocap_flash is None else mocap_flash.off_s,
@@ -215,25 +216,19 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
         return result, lit
     if errors:
         raise errors[0]
-    # Both cameras share the host clock and see the same flash: the light went off inside every
-    # camera's interval, and between the mocap's last blind and first tracked sample.
-    lo = max(f.off_lo_s for f in cam_flash.values())
-    hi = min(f.off_hi_s for f in cam_flash.values())
-    if lo > hi:  # the cameras disagree (jitter, read-out model): keep what any of them allows
-        lo = min(f.off_lo_s for f in cam_flash.values())
-        hi = max(f.off_hi_s for f in cam_flash.values())
-    t_cam_off = float(np.clip(np.mean([f.off_s for f in cam_flash.values()]), lo, hi))
-    flash_offset = t_cam_off - mocap_flash.off_s
-    off_lo = lo - mocap_flash.first_tracked_s
-    off_hi = hi - mocap_flash.last_untracked_s
+    # Both cameras share the host clock and see the same flash; the mocap brackets both edges.
+    off_lo, off_hi, edges = sync.flash_offset_bounds(list(cam_flash.values()), mocap_flash)
+    flash_offset = 0.5 * (off_lo + off_hi)
     result["flash_offset_s"] = flash_offset
     result["flash_offset_bounds_s"] = [off_lo, off_hi]
+    result["flash_edges"] = edges
     result["camera_flash_method"] = {c: f.method for c, f in cam_flash.items()}
     half = 0.5 * (off_hi - off_lo)
-    # Refine over everything the flash allows (at least one mocap period either side), plus a
-    # little margin for camera timestamp jitter.
+    # Refine only inside what both flash edges allow (plus camera timestamp jitter): the image
+    # refinement is biased by a few ms (images are not a function of the tip pose alone), so it
+    # may choose within the flash window but never overrule it.
+    window = half + 0.001
     feats, times = [], []
-    window = max(half, 1.0 / rate) + 0.002
     center = 0.5 * (off_lo + off_hi)
     for cam, st in streams.items():
         f = cam_flash[cam]
@@ -247,6 +242,7 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
     ratio = min(f.drop_ratio for f in cam_flash.values())
     flash_conf = float(1.0 - 1.0 / ratio) if np.isfinite(ratio) else 1.0
     if ref is not None and ref.sharpness > 0.02:
+        ref.offset_s = float(np.clip(ref.offset_s, off_lo, off_hi))
         result.update(
             mocap_to_host_s=ref.offset_s,
             method="flash+refine",

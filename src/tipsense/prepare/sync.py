@@ -34,6 +34,7 @@ class MocapFlash:
     last_untracked_s: float
     first_tracked_s: float
     start_s: float  # first untracked sample of the blackout
+    last_tracked_before_s: float  # the tracked sample just before it
     run: tuple[int, int]  # sample indices [start, stop) of the blackout
     ratio: float  # blackout length / longest other run near the start
 
@@ -56,6 +57,18 @@ class CameraFlash:
     lit: np.ndarray  # per frame: did its exposure see the flash at all
     method: str  # "partial-frame" (sub-frame from a linear read-out) or "frame" (saturated)
     fractions: dict = field(default_factory=dict)  # frame index -> lit fraction, where measured
+    on_lo_s: float = -np.inf  # the light surely came on within [on_lo_s, on_hi_s]
+    on_hi_s: float = np.inf
+
+
+def _below_full(levels: np.ndarray, lit: np.ndarray, k: int) -> bool:
+    """Is lit frame k clearly darker than the fully lit frames (so partly lit)?"""
+    inner = levels[lit]
+    if inner.size < 5:
+        return False
+    full = float(np.median(inner))
+    spread = max(1.0, 4.0 * _robust_sigma(np.diff(inner)))
+    return bool(levels[k] < full - spread)
 
 
 def _robust_sigma(x: np.ndarray) -> float:
@@ -184,19 +197,27 @@ def find_camera_flash(
         lo, hi = off - 0.1 * exposure_s, off + 0.1 * exposure_s
         method = "partial-frame"
     else:
-        # Saturated: frame i+1 lit at all means the edge fell inside its exposure; else inside
-        # frame i's exposure if it looks partly lit; else between the two exposures.
-        if lit[i + 1]:
-            lo, hi = t[i + 1], t[i + 1] + exposure_s
-        elif lf[i] < 0.97:
-            lo, hi = t[i], t[i] + exposure_s
-        else:
-            lo, hi = min(t[i] + exposure_s, t[i + 1]), t[i + 1]
+        # Saturated: the read-out no longer says how much of an exposure was lit, only whether it
+        # saw the light at all. The last lit frame k started before the light went off, the first
+        # dark one after it; a frame whose level stays clearly below the fully lit level cannot
+        # have been lit for its whole exposure, so its end bounds the edge too.
+        k = b - 1
+        lo = float(t[k])
+        hi = float(t[k + 1]) if k + 1 < n else float(t[k]) + exposure_s
+        if _below_full(levels, lit, k):
+            hi = min(hi, float(t[k]) + exposure_s)
         off = 0.5 * (lo + hi)
         method = "frame"
+    # The rising edge the same way: the first lit frame a ended its exposure after the light came
+    # on, the frame before it ended before; a partly lit first frame started after it came on.
+    on_hi = float(t[a]) + exposure_s
+    on_lo = float(t[a - 1]) + exposure_s if a > 0 else -np.inf
+    if _below_full(levels, lit, a):
+        on_lo = max(on_lo, float(t[a]))
     on = float(t[a]) if a > 0 else float(t[0])
     return CameraFlash(
         off_s=float(off), off_lo_s=float(lo), off_hi_s=float(hi), on_s=min(on, float(off)), drop_frame=i,
+        on_lo_s=float(on_lo), on_hi_s=float(on_hi),
         drop_ratio=float(ratio), lit=lit, method=method, fractions=fractions,
     )
 
@@ -250,19 +271,59 @@ def find_mocap_flash(
             line=None if line_of is None else line_of(a),
         )
     if base_untracked is not None:
+        # The same holds for the start: a body can be lost a sample early by chance, never late.
         for a2, b2 in runs_of(base_untracked):
-            if a2 < b and b2 > a and abs(b2 - b) <= 2:
-                b = min(b, b2)
+            if a2 < b and b2 > a and abs(b2 - b) <= 2 and abs(a2 - a) <= 2:
+                a, b = max(a, a2), min(b, b2)
                 break
     if b >= t.size:
         raise InputError(where, f"the tracking blackout lasts to the end of the take; no sync flash end. {OFFSET_HINT}")
     return MocapFlash(
+        last_tracked_before_s=float(t[a - 1]) if a > 0 else -np.inf,
         last_untracked_s=float(t[b - 1]),
         first_tracked_s=float(t[b]),
         start_s=float(t[a]),
         run=(int(a), int(b)),
         ratio=float(ratio),
     )
+
+
+def _intersect(intervals: list[tuple[float, float]]) -> tuple[float, float] | None:
+    lo = max(a for a, _ in intervals)
+    hi = min(b for _, b in intervals)
+    return (lo, hi) if lo <= hi else None
+
+
+def flash_offset_bounds(cams: list[CameraFlash], mocap: MocapFlash) -> tuple[float, float, list[str]]:
+    """The clock offsets both flash edges allow, and which edges were used.
+
+    Every camera shares the host clock, so the light went off (and came on) inside every camera's
+    interval; their frame grids are a few ms apart, so together they pin an edge tighter than any
+    one. The mocap brackets each edge between a tracked and an untracked sample. Each edge then
+    bounds the offset on its own; both together bound it tighter. An edge whose intervals
+    disagree (read-out model off) is left out rather than trusted.
+    """
+    m = mocap
+    out: list[tuple[float, float]] = []
+    used = []
+    off = _intersect([(f.off_lo_s, f.off_hi_s) for f in cams])
+    if off is not None:
+        out.append((off[0] - m.first_tracked_s, off[1] - m.last_untracked_s))
+        used.append("off")
+    on = _intersect([(f.on_lo_s, f.on_hi_s) for f in cams])
+    if on is not None and np.isfinite(m.last_tracked_before_s) and np.all(np.isfinite(on)):
+        out.append((on[0] - m.start_s, on[1] - m.last_tracked_before_s))
+        used.append("on")
+    if out:
+        both = _intersect(out)
+        if both is not None:
+            return float(both[0]), float(both[1]), used
+        out, used = out[:1], used[:1]
+        return float(out[0][0]), float(out[0][1]), used
+    # The cameras disagree on the end: keep what any of them allows.
+    lo = min(f.off_lo_s for f in cams) - m.first_tracked_s
+    hi = max(f.off_hi_s for f in cams) - m.last_untracked_s
+    return float(lo), float(hi), []
 
 
 def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
