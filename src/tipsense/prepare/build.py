@@ -354,28 +354,34 @@ def remux(src, dst: Path, times: np.ndarray) -> None:
     from fractions import Fraction
 
     raw = Path(src.video).suffix.lower() in {".h264", ".264", ".avc"}
-    with av.open(str(src.video), format="h264" if raw else None) as inp, av.open(
-        str(dst), "w", format="mp4", options={"fflags": "+bitexact"}
-    ) as out:
+    with av.open(str(src.video), format="h264" if raw else None) as inp:
         s_in = inp.streams.video[0]
-        s_out = out.add_stream_from_template(s_in)
-        # Keep the source's time base so every pts (the host-clock exposure start) survives exactly.
+        # Keep the source's time base so every pts (the host-clock exposure start) survives exactly;
+        # the movie timescale must match it, or the MP4 edit list rounds the start to milliseconds.
         tb = Fraction(1, 90000) if raw or s_in.time_base is None else s_in.time_base
-        s_out.time_base = tb
-        i = 0
-        for pkt in inp.demux(s_in):
-            if pkt.size == 0:
-                continue
-            if raw:
-                if i >= times.size:
-                    break
-                pkt.pts = pkt.dts = int(round(times[i] / tb))
-                pkt.time_base = tb
-                i += 1
-            elif pkt.dts is None:
-                continue
-            pkt.stream = s_out
-            out.mux(pkt)
+        options = {"fflags": "+bitexact", "movie_timescale": str(tb.denominator)}
+        with av.open(str(dst), "w", format="mp4", options=options) as out:
+            _copy_packets(inp, s_in, out, tb, times if raw else None)
+
+
+def _copy_packets(inp, s_in, out, tb, times) -> None:
+    """Mux every packet of ``s_in`` into ``out``; with ``times`` (raw .h264), stamp them from it."""
+    s_out = out.add_stream_from_template(s_in)
+    s_out.time_base = tb
+    i = 0
+    for pkt in inp.demux(s_in):
+        if pkt.size == 0:
+            continue
+        if times is not None:
+            if i >= times.size:
+                break
+            pkt.pts = pkt.dts = int(round(times[i] / tb))
+            pkt.time_base = tb
+            i += 1
+        elif pkt.dts is None:
+            continue
+        pkt.stream = s_out
+        out.mux(pkt)
 
 
 def _write_csv(path: Path, df: pd.DataFrame) -> None:

@@ -73,7 +73,10 @@ def plan_session(name: str, seconds: float, wear: float, look: Look, rng: np.ran
         dropout_rate=float(rng.uniform(0.002, 0.01)),
         gap_rate=float(rng.uniform(0.0005, 0.002)),
         gap_length=int(rng.integers(4, 16)),
-        pos_noise_mm=float(rng.uniform(0.08, 0.2)),
+        # Per-axis jitter of a rigid body's pivot: a six-camera Flex 13 booth tracks a static body to
+        # a few hundredths to about a tenth of a millimetre (its stated accuracy, 0.2-0.3 mm, also
+        # holds calibration error, which moves the whole take and not each sample).
+        pos_noise_mm=float(rng.uniform(0.05, 0.12)),
         rot_noise_deg=float(rng.uniform(0.05, 0.2)),
         wear=wear,
         exposure_s={"cam0": look.exposure_s, "cam1": look.exposure_s},
