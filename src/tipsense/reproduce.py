@@ -32,10 +32,11 @@ class Settings:
     timing_runs: int = 50
 
 
-FULL = Settings(trajectories=20, seconds=30.0, camera_size=(480, 360), image_size=(224, 224), epochs=30, patience=8)
-# Sized for < 15 min on 2 shared CPU cores: few short takes at a small camera size, few epochs;
-# the network still sees 224x224 frames.
-QUICK = Settings(trajectories=5, seconds=6.0, camera_size=(160, 120), image_size=(224, 224), epochs=6, patience=3,
+FULL = Settings(trajectories=24, seconds=20.0, camera_size=(480, 360), image_size=(224, 224), epochs=30, patience=8)
+# Sized for < 15 min on 2 shared CPU cores: short takes at a small camera size, few epochs; the
+# network still sees 224x224 frames. Many short takes rather than few long ones: what makes the
+# trajectory split generalise is the variety of builds, lighting and wear, not the frame count.
+QUICK = Settings(trajectories=10, seconds=6.0, camera_size=(160, 120), image_size=(224, 224), epochs=6, patience=3,
                  timing_runs=30)
 
 # (step, dataset, train options)
