@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from tipsense.models import build_model, save_model
-from tipsense.preprocess import resize_frame, to_unit_float
+from tipsense.preprocess import RESIZE_NAME, resize_frame, to_unit_float
 
 W, H, FPS = 160, 120, 30
 INPUT = (64, 64)  # small, so the tests stay fast on 2 shared cores
@@ -64,7 +64,7 @@ def make_model_folder(
     model = build_model(arch, input_size=input_size)
     meta = {
         "architecture": arch,
-        "input": {"width": input_size[0], "height": input_size[1], "camera": "cam0", "resize": "pil-bilinear-antialias"},
+        "input": {"width": input_size[0], "height": input_size[1], "camera": "cam0", "resize": RESIZE_NAME},
         "normalization": {"mean": x.mean((0, 2, 3)).tolist(), "std": x.std((0, 2, 3)).tolist()},
         "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": [1.0, -2.0, 110.0], "std": [8.0, 3.0, 4.0]},
         "config": {"model": arch, "seed": seed},

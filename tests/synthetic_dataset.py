@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tipsense.preprocess import RESIZE_NAME
+
 
 def draw(x: float, y: float, z: float, *, size: tuple[int, int], gain: float, tint: np.ndarray) -> np.ndarray:
     w, h = size
@@ -79,7 +81,7 @@ def write_synthetic_dataset(
         "created_by": "tests/synthetic_dataset.py",
         "fps": 15.0,
         "cameras": list(cameras),
-        "image_size": {"width": size[0], "height": size[1], "resize": "pil-bilinear-antialias"},
+        "image_size": {"width": size[0], "height": size[1], "resize": RESIZE_NAME},
         "source_size": {"width": size[0], "height": size[1]},
         "units": {"position": "mm", "time": "s", "servo": "deg"},
         "frames": {"total": len(df), "valid": n_valid, "invalid": {"gap": len(df) - n_valid, "flash": 0, "outside": 0}},

@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 from tipsense.cli import app
 from tipsense.errors import InputError, TipsenseError
+from tipsense.preprocess import RESIZE_NAME
 from tipsense.estimator import TipEstimator
 from tipsense.export import OPSET, export_onnx
 
@@ -49,7 +50,7 @@ def test_graph_is_checked_static_opset13_with_metadata(onnx_file, run):
     props = {p.key: p.value for p in proto.metadata_props}
     assert props["tipsense.camera"] == "cam0"
     assert (props["tipsense.input_width"], props["tipsense.input_height"]) == (str(INPUT[0]), str(INPUT[1]))
-    assert props["tipsense.resize"] == "pil-bilinear-antialias"
+    assert props["tipsense.resize"] == RESIZE_NAME
     assert props["tipsense.units"] == "mm"
     assert "0..255" in props["tipsense.input"] and "NCHW" in props["tipsense.input"]
     assert json.loads(props["tipsense.model_json"])["architecture"] == "simplecnn"

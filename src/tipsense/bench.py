@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from .estimator import BACKENDS, TipEstimator
+from .preprocess import RESIZE_NAME
 
 CLIP_SIZE = (480, 360)
 CLIP_SECONDS = 2.0
@@ -138,7 +139,7 @@ def _random_model(name: str, folder: Path, clip: Path) -> Path:
     run.mkdir(parents=True, exist_ok=True)
     meta = {
         "architecture": name,
-        "input": {"width": 224, "height": 224, "camera": "cam0", "resize": "pil-bilinear-antialias"},
+        "input": {"width": 224, "height": 224, "camera": "cam0", "resize": RESIZE_NAME},
         "normalization": {"mean": x.mean((0, 2, 3)).tolist(), "std": x.std((0, 2, 3)).tolist()},
         "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": [0.0, 0.0, 100.0], "std": [10.0, 10.0, 5.0]},
         "config": {"note": "random weights for benchmarking"},
