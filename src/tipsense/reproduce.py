@@ -36,7 +36,7 @@ FULL = Settings(trajectories=24, seconds=20.0, camera_size=(480, 360), image_siz
 # Sized for < 15 min on 2 shared CPU cores: short takes at a small camera size, few epochs; the
 # network still sees 224x224 frames. Many short takes rather than few long ones: what makes the
 # trajectory split generalise is the variety of builds, lighting and wear, not the frame count.
-QUICK = Settings(trajectories=10, seconds=6.0, camera_size=(160, 120), image_size=(224, 224), epochs=6, patience=3,
+QUICK = Settings(trajectories=10, seconds=6.0, camera_size=(160, 120), image_size=(224, 224), epochs=9, patience=4,
                  timing_runs=30)
 
 # (step, dataset, train options)

@@ -379,6 +379,7 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
         "split": {"kind": split_obj["kind"], **{p: int(len(r)) for p, r in rows.items()}},
     }
 
+    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     show = progress and main
@@ -386,7 +387,7 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
     stopped_early = state["bad_epochs"] >= config["patience"]
     t_all = time.perf_counter()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  disable=not show, transient=False) as bar:
+                  console=Console(stderr=True), disable=not show, transient=False) as bar:
         ep_task = bar.add_task(f"train {config['model']}", total=config["epochs"], completed=start_epoch)
         batch_task = bar.add_task("  batches", total=None)
         for epoch in range(start_epoch, config["epochs"]):
