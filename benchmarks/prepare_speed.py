@@ -1,7 +1,9 @@
 """Camera frames prepared per second on one core (decode, resize, cache, sync, labels) at 480x360.
 
 Simulates a small study at 480x360 (not timed), then times `prepare_dataset` with one decoder
-thread. Prints human-readable lines, then one JSON line last.
+thread twice: a cold run (the first in the process, paying one-off library imports, about a
+second) and a warm run (what each further session costs in a large study). Prints
+human-readable lines, then one JSON line last; the target applies to the warm rate.
 
     .venv/bin/python benchmarks/prepare_speed.py [--sessions 2] [--seconds 8]
 """
@@ -35,14 +37,18 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         study = Path(tmp) / "study"
         simulate_study(study, trajectories=args.sessions, seconds=args.seconds, size=(480, 360), progress=False)
-        t0 = time.perf_counter()
-        summary = prepare_dataset([study], Path(tmp) / "ds", size=(w, h), progress=False, threads=1)
-        dt = time.perf_counter() - t0
+        seconds = {}
+        for run in ("cold", "warm"):
+            t0 = time.perf_counter()
+            summary = prepare_dataset([study], Path(tmp) / f"ds_{run}", size=(w, h), progress=False, threads=1)
+            seconds[run] = time.perf_counter() - t0
     n = summary["frames"]["total"]
-    fps = n / dt
-    print(f"prepared {n} camera frames (480x360 -> {w}x{h}) from {args.sessions} sessions in {dt:.2f} s on one core")
-    print(f"{fps:.0f} frames/s (target {TARGET_FPS:.0f}: {'met' if fps >= TARGET_FPS else 'NOT met'})")
-    print(json.dumps({"benchmark": "prepare_speed", "frames": n, "seconds": dt, "frames_per_s": fps, "source_size": [480, 360],
+    fps = {run: n / dt for run, dt in seconds.items()}
+    print(f"prepared {n} camera frames (480x360 -> {w}x{h}) from {args.sessions} sessions on one core: "
+          f"cold {seconds['cold']:.2f} s ({fps['cold']:.0f} frames/s), warm {seconds['warm']:.2f} s")
+    print(f"{fps['warm']:.0f} frames/s warm (target {TARGET_FPS:.0f}: {'met' if fps['warm'] >= TARGET_FPS else 'NOT met'})")
+    print(json.dumps({"benchmark": "prepare_speed", "frames": n, "seconds": seconds["warm"], "frames_per_s": fps["warm"],
+                      "cold_seconds": seconds["cold"], "cold_frames_per_s": fps["cold"], "source_size": [480, 360],
                       "cache_size": [w, h], "cores": 1, "target_frames_per_s": TARGET_FPS}))
 
 
