@@ -78,7 +78,7 @@ def test_no_mocap(folder):
 
 def test_json_error_has_line_and_column(folder):
     (folder / "session.json").write_text('{\n  "schema": "tipsense.session/1",\n  "notes": oops\n}\n')
-    with pytest.raises(InputError, match=r"session\.json:3:12: invalid JSON"):
+    with pytest.raises(InputError, match=r"session\.json:3:12: not valid JSON"):
         load_session(folder)
 
 

@@ -8,7 +8,6 @@ read of the memmap per batch is far faster than the model (see benchmarks/train_
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -17,6 +16,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import InputError
+from .fsutil import read_json
 
 DATASET_SCHEMA = "tipsense.dataset/1"
 SPLIT_SCHEMA = "tipsense.split/1"
@@ -77,12 +77,7 @@ def open_dataset(path: str | Path, *, camera: str = "cam0") -> Dataset:
     """Open a dataset folder (docs/formats.md); invalid frames and other cameras are left out."""
     path = Path(path)
     info_path = path / "meta" / "info.json"
-    if not info_path.is_file():
-        raise InputError(info_path, "missing: not a tipsense dataset folder (run `tipsense prepare` first)")
-    try:
-        info = json.loads(info_path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(info_path, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    info = read_json(info_path, missing="not a tipsense dataset folder (run `tipsense prepare` first)")
     if info.get("schema") != DATASET_SCHEMA:
         raise InputError(info_path, f"schema is {info.get('schema')!r}, expected {DATASET_SCHEMA!r}")
     pq = path / "frames.parquet"
@@ -162,12 +157,7 @@ def make_split(ds: Dataset, kind: str = "trajectory", *, seed: int = 0) -> dict[
 
 def read_split(path: str | Path) -> dict[str, Any]:
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "missing: the run has no split.json")
-    try:
-        split = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    split = read_json(path, missing="the run has no split.json")
     if split.get("schema") != SPLIT_SCHEMA or split.get("kind") not in SPLITS:
         raise InputError(path, f"not a {SPLIT_SCHEMA} file with kind in {SPLITS}")
     return split

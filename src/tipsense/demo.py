@@ -137,7 +137,7 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
         "timings_s": timings,
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
     }
-    report_md, report_html = write_demo_report(out, summary, predictions=predictions, live=live_track["frame"], video=video)
+    report_md, report_html = write_demo_report(out, summary, live=live_track["frame"], video=video)
     summary["report"] = {"markdown": str(report_md), "html": str(report_html)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     return summary

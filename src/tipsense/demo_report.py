@@ -10,7 +10,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from .document import Document  # noqa: E402
@@ -88,7 +87,7 @@ def _study_rows(out: Path, prep: dict) -> list[list[object]]:
     return rows
 
 
-def write_demo_report(out: Path, summary: dict, *, predictions: pd.DataFrame, live: pd.DataFrame, video: Path):
+def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Path):
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
     doc = Document("tipsense demo report")

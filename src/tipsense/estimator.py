@@ -29,7 +29,7 @@ from .preprocess import check_frame, normalize, resize_frame, to_unit_float
 
 BACKENDS = ("torch", "onnxruntime")
 
-# PIL hands back read-only arrays; to_unit_float only reads them (permute + float copy), so torch's
+# Frames may arrive read-only (memory-mapped caches, decoder buffers); to_unit_float only reads them (permute + float copy), so torch's
 # warning about non-writable arrays does not apply.
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
 

@@ -4,13 +4,14 @@ failed or interrupted command never leaves a half-written folder or file behind.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import OutputExistsError
+from .errors import InputError, OutputExistsError
 
 
 @contextlib.contextmanager
@@ -52,3 +53,15 @@ def atomic_file(final: str | Path, *, overwrite: bool = True) -> Iterator[Path]:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_file(path) as tmp:
         tmp.write_text(text, encoding="utf-8")
+
+
+def read_json(path: str | Path, *, missing: str) -> object:
+    """Parse a JSON file written by tipsense or a user. A missing file raises InputError with
+    ``missing`` as the explanation; invalid JSON raises one naming the line and column."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, f"missing: {missing}")
+    try:
+        return json.loads(path.read_text(encoding="utf-8-sig"))  # -sig: editors on Windows add a BOM
+    except json.JSONDecodeError as e:
+        raise InputError(path, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None

@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from .errors import InputError
+from .fsutil import read_json
 
 MODEL_SCHEMA = "tipsense.model/1"
 
@@ -116,12 +117,7 @@ def save_model(run_dir: str | Path, model: nn.Module, meta: dict[str, Any]) -> N
 
 def read_model_meta(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / "model.json"
-    if not path.is_file():
-        raise InputError(path, "missing: a model folder needs model.json and model.safetensors")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(path, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    meta = read_json(path, missing="a model folder needs model.json and model.safetensors")
     if meta.get("schema") != MODEL_SCHEMA:
         raise InputError(path, f"schema is {meta.get('schema')!r}, expected {MODEL_SCHEMA!r}")
     for key in ("architecture", "input", "normalization", "targets"):

@@ -34,7 +34,7 @@ from torch import nn
 
 from . import data as D
 from .errors import InputError, OutputExistsError, TipsenseError
-from .fsutil import atomic_dir, atomic_file, write_text_atomic
+from .fsutil import atomic_dir, atomic_file, read_json, write_text_atomic
 from .models import MODELS, build_model, save_model
 from .preprocess import RESIZE_NAME, normalize, to_unit_float
 
@@ -198,10 +198,7 @@ def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
     for p in (cj, cs):
         if not p.is_file():
             raise InputError(p, "missing: --resume needs the checkpoint of an earlier run")
-    try:
-        state = json.loads(cj.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(cj, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    state = read_json(cj, missing="--resume needs the checkpoint of an earlier run")
     tensors = load_file(str(cs))
     model_state = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
     opt_state: dict[int, dict[str, torch.Tensor]] = {}

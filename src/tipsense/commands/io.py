@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import app, parse_size, print_json, user_errors  # noqa: F401
+from .common import app, print_json, user_errors  # noqa: F401
 
 
 @app.command()

@@ -3,12 +3,12 @@
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import InputError
+from ..fsutil import read_json
 
 SCHEMA = "tipsense.session/1"
 _CAM_RE = re.compile(r"^(cam\d+)\.(mp4|mkv|h264)$", re.IGNORECASE)
@@ -64,10 +64,7 @@ def load_session(folder: str | Path) -> Session:
     sj = folder / "session.json"
     cfg: dict = {}
     if sj.is_file():
-        try:
-            cfg = json.loads(sj.read_text(encoding="utf-8-sig"))
-        except json.JSONDecodeError as e:
-            raise InputError(sj, f"invalid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+        cfg = read_json(sj, missing="session.json")
         if not isinstance(cfg, dict):
             raise InputError(sj, "session.json must hold a JSON object", line=1)
         schema = cfg.get("schema", SCHEMA)
