@@ -32,7 +32,7 @@ def _plot_canvas(track: pd.DataFrame, height: int) -> tuple[np.ndarray, callable
     fig, axes = plt.subplots(3, 1, figsize=(width / dpi, height / dpi), dpi=dpi, sharex=True)
     t = track["t"].to_numpy() - track["t"].iloc[0]
     for ax, axis in zip(axes, AXES):
-        ax.plot(t, track[axis], color=COLORS[axis], lw=1.2, label="true")
+        ax.plot(t, track[axis], color=COLORS[axis], lw=1.2, label="mocap label")
         ax.plot(t, track["p" + axis], color="k", lw=0.9, ls="--", label="predicted")
         ax.set_ylabel(f"{axis} (mm)", fontsize=7)
         ax.tick_params(labelsize=6)

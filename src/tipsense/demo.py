@@ -24,10 +24,10 @@ from .errors import OutputExistsError, TipsenseError
 
 @dataclass
 class DemoConfig:
-    trajectories: int = 8
+    trajectories: int = 10
     seconds: float = 12.0
     size: tuple[int, int] = (480, 360)
-    epochs: int = 15
+    epochs: int = 12
     seed: int = 0
     device: str = "auto"
     bench_frames: int = 150
@@ -155,8 +155,9 @@ def _live_vs_truth(live_jsonl: Path, session_dir: Path) -> dict:
         truth, left_on="frame", right_on="frame_index", how="inner"
     )
     # The first second holds the sync flash: the estimator's answer there is meaningless.
-    flash_end = json.loads((session_dir / "truth" / "truth.json").read_text())["flash"]["off_host_s"]
-    settled = joined[joined["t"] > flash_end + 0.1]
+    flash = json.loads((session_dir / "truth" / "truth.json").read_text())["flash"]
+    joined["flash"] = (joined["t"] + 0.05 >= flash["on_host_s"]) & (joined["t"] <= flash["off_host_s"] + 0.1)
+    settled = joined[joined["t"] > flash["off_host_s"] + 0.1]
     err = np.sqrt(((settled[["px", "py", "pz"]].to_numpy() - settled[["x", "y", "z"]].to_numpy()) ** 2).sum(axis=1))
     return {
         "frame": joined,

@@ -43,7 +43,11 @@ def _sample_frames(study: Path, out_png: Path, *, per_row: int = 4) -> Path:
 def _live_plot(live: pd.DataFrame, out_png: Path) -> Path:
     fig, axes = plt.subplots(3, 1, figsize=(8, 5.5), sharex=True)
     t = live["t"] - live["t"].iloc[0]
+    flash_t = t[live["flash"].to_numpy()] if "flash" in live else t[:0]
     for ax, axis in zip(axes, "xyz"):
+        if len(flash_t):
+            ax.axvspan(flash_t.min(), flash_t.max(), color="gold", alpha=0.3,
+                       label="sync flash (no valid estimate)")
         ax.plot(t, live[axis], label="truth (simulator)", lw=1.3)
         ax.plot(t, live["p" + axis], label="live estimate (ONNX)", lw=0.9, ls="--", color="k")
         ax.set_ylabel(f"{axis} (mm)")

@@ -13,10 +13,10 @@ from .common import app, parse_size, print_json, user_errors  # noqa: F401
 @user_errors
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Folder to create with the study, dataset, model, report."),
-    trajectories: int = typer.Option(8, "--trajectories", min=5, help="Simulated takes (60/20/20 split by take)."),
+    trajectories: int = typer.Option(10, "--trajectories", min=5, help="Simulated takes (60/20/20 split by take)."),
     seconds: float = typer.Option(12.0, "--seconds", min=4.0, help="Length of each take, s."),
     size: str = typer.Option("480x360", "--size", help="Camera resolution WIDTHxHEIGHT."),
-    epochs: int = typer.Option(15, "--epochs", min=1, help="Maximum training epochs (early stopping may end sooner)."),
+    epochs: int = typer.Option(12, "--epochs", min=1, help="Maximum training epochs (early stopping may end sooner)."),
     seed: int = typer.Option(0, "--seed", help="Random seed for the study and the training."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object (last line)."),
