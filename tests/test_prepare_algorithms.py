@@ -105,6 +105,10 @@ def test_refinement_pulls_a_wrong_flash_offset_close_to_the_truth():
     assert ref is not None
     assert abs(ref.offset_s - true_offset) < 0.003  # from 7 ms off to within 3 ms
     assert ref.sharpness > 0.1
+    # A window that does not contain the truth: the residual keeps falling toward one end, which
+    # is no minimum; the refinement must say so (sharpness 0) rather than pick the window's edge.
+    outside = sync.refine_offset([t_host], [feats], t_m, tip, true_offset + 0.030, window_s=0.010)
+    assert outside is not None and outside.sharpness == 0.0
 
 
 def test_fill_single_gaps_only():

@@ -346,7 +346,7 @@ class Refinement:
     offset_s: float
     grid_s: np.ndarray
     residual: np.ndarray
-    sharpness: float  # (edge residual - minimum) / minimum: how clearly the curve has a minimum
+    sharpness: float  # (edge residual - minimum) / minimum: how clearly the curve has a minimum; 0 if none inside
     n_frames: int
 
 
@@ -418,6 +418,10 @@ def refine_offset(
             best += 0.5 * step_s * (y0 - y2) / den
     edge = 0.5 * (total[0] + total[-1])
     sharp = float((edge - total[g]) / max(total[g], 1e-12))
+    if g <= 1 or g >= grid.size - 2:
+        # The residual is still falling at the end of the window: no minimum inside it, so the
+        # curve says nothing about where in the window the offset is (the flash estimate stands).
+        sharp = 0.0
     return Refinement(offset_s=best, grid_s=grid, residual=total, sharpness=sharp, n_frames=used)
 
 
