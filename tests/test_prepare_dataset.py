@@ -212,24 +212,19 @@ def test_non_monotonic_time(session_copy, tmp_path):
     assert "mocap.csv:20" in msg  # file and line
 
 
-def test_absurd_value(session_copy, tmp_path):
+@pytest.mark.parametrize(
+    "row, column, value",
+    [(300, 6, "1e12"), (250, 7, "nan")],  # an absurd tip x; a NaN tip y
+    ids=["absurd", "nan"],
+)
+def test_bad_value(session_copy, tmp_path, row, column, value):
     lines = _mocap_lines(session_copy)
-    cells = lines[300].rstrip("\n").split(",")
-    cells[6] = "1e12"  # tip position x
-    lines[300] = ",".join(cells) + "\n"
+    cells = lines[row].rstrip("\n").split(",")
+    cells[column] = value
+    lines[row] = ",".join(cells) + "\n"
     (session_copy / "mocap.csv").write_text("".join(lines))
     msg = _run_bad(session_copy, tmp_path / "out")
-    assert "mocap.csv:301" in msg
-
-
-def test_nan_value(session_copy, tmp_path):
-    lines = _mocap_lines(session_copy)
-    cells = lines[250].rstrip("\n").split(",")
-    cells[7] = "nan"  # tip position y
-    lines[250] = ",".join(cells) + "\n"
-    (session_copy / "mocap.csv").write_text("".join(lines))
-    msg = _run_bad(session_copy, tmp_path / "out")
-    assert "mocap.csv:251" in msg
+    assert f"mocap.csv:{row + 1}" in msg  # file and line
 
 
 def test_pts_file_length_mismatch(session_copy, tmp_path):
