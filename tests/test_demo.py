@@ -44,6 +44,8 @@ def test_demo_report_is_self_contained_with_pictures(demo_run):
     md = (out / "report.md").read_text()
     for section in ("Rig and study", "Accuracy on unseen trajectories", "Live estimator", "Latency per stage"):
         assert f"## {section}" in md
+    video_line = next(line for line in md.splitlines() if "(test_trajectory.mp4)" in line)
+    assert not video_line.startswith("!")  # linked: Markdown would show a video as a broken image
     for link in ("plots/sample_frames.png", "plots/live_tracking.png", "test_trajectory.mp4"):
         assert link in md and (out / link).is_file()
     html = (out / "report.html").read_text()

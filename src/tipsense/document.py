@@ -57,7 +57,10 @@ class Document:
                 out.append("")
             elif kind == "image":
                 path, caption = value
-                out += [f"![{caption}]({path.as_posix()})", f"*{caption}*", ""]
+                if _is_video(path):  # Markdown has no video syntax; link it (the HTML embeds it)
+                    out += [f"[{caption}]({path.as_posix()})", ""]
+                else:
+                    out += [f"![{caption}]({path.as_posix()})", f"*{caption}*", ""]
         return "\n".join(out)
 
     def to_html(self, base: Path) -> str:
@@ -103,10 +106,14 @@ def _inline_code(text: str) -> str:
     return "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
 
 
+def _is_video(path: Path) -> bool:
+    return (mimetypes.guess_type(path.name)[0] or "").startswith("video/")
+
+
 def _embedded(path: Path, caption: str) -> str:
     mime = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
     data = base64.b64encode(path.read_bytes()).decode("ascii")
-    if mime.startswith("video/"):
+    if _is_video(path):
         return f'<video controls src="data:{mime};base64,{data}"></video>'
     return f'<img alt="{html.escape(caption)}" src="data:{mime};base64,{data}">'
 
