@@ -193,6 +193,25 @@ def test_latest_slot_drop_and_block_modes():
     assert got == list(range(20)) and b.dropped == 0
 
 
+def test_raw_h264_takes_its_capture_times_from_the_pts_file(run, clip, tmp_path, capsys):
+    # rpicam-vid --save-pts writes cam0.h264 (no timestamps inside) and cam0.pts beside it.
+    import av
+
+    raw = tmp_path / "cam0.h264"
+    with av.open(str(clip)) as inp, av.open(str(raw), "w", format="h264") as out:
+        s_out = out.add_stream_from_template(inp.streams.video[0])
+        for pkt in inp.demux(inp.streams.video[0]):
+            if pkt.dts is not None:
+                pkt.stream = s_out
+                out.mux(pkt)
+    times_ms = 1000.0 + 33.368 * np.arange(N)
+    (tmp_path / "cam0.pts").write_text("# timecode format v2\n" + "".join(f"{t:.3f}\n" for t in times_ms))
+    stats = run_live(run, str(raw), out="-", fast=True)
+    recs = read_jsonl(capsys.readouterr().out)
+    assert stats["frames"] == N
+    np.testing.assert_allclose([r["t"] for r in recs], times_ms / 1000.0, atol=1e-6)
+
+
 def test_cli_run_stats_on_stderr_and_positions_on_stdout(run, clip):
     r = CliRunner().invoke(app, ["run", "--model", str(run), "--source", str(clip), "--fast", "--filter", "one-euro"])
     assert r.exit_code == 0, r.output

@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import InputError, TipsenseError
 from .fsutil import atomic_file
+from .io.video import RAW_SUFFIXES, read_pts_file
 
 FIELDS = ("t", "frame", "x", "y", "z", "latency_ms")
 
@@ -47,8 +48,10 @@ class Frame:
 class _AvSource:
     """A video file or a V4L2 device, decoded by PyAV."""
 
-    def __init__(self, spec: str, *, fmt: str | None = None, live: bool = False, options: dict | None = None):
+    def __init__(self, spec: str, *, fmt: str | None = None, live: bool = False, options: dict | None = None,
+                 times: np.ndarray | None = None):
         self.spec, self.fmt, self.live, self.options = spec, fmt, live, options or {}
+        self.times = times  # capture times from a pts file, for raw H.264 that carries none
         self.container = None
         self.fps: float | None = None
 
@@ -77,7 +80,9 @@ class _AvSource:
                 index += 1
                 continue
             for f in decoded:
-                if self.live or f.time is None:
+                if self.times is not None:
+                    t = float(self.times[index]) if index < len(self.times) else float("nan")
+                elif self.live or f.time is None:
                     t = time.time()
                 else:
                     t = float(f.time)
@@ -171,7 +176,12 @@ def open_source(spec: str, *, size: tuple[int, int] | None = None, fps: float | 
         path = Path(spec)
         if not path.is_file():
             raise InputError(path, "no such video file (a source is a file, /dev/videoN or a GStreamer pipeline)")
-        source = _AvSource(str(path))
+        times = None
+        pts = path.with_suffix(".pts")
+        if path.suffix.lower() in RAW_SUFFIXES and pts.is_file():
+            # An rpicam-vid / picamera2 recording: the capture times live in its --save-pts file.
+            times = read_pts_file(pts)
+        source = _AvSource(str(path), times=times)
     source.open()
     return source
 

@@ -18,6 +18,7 @@ import pandas as pd
 from .. import __version__
 from ..errors import InputError, OutputExistsError, TipsenseError
 from ..fsutil import atomic_dir
+from ..io.video import RAW_SUFFIXES
 from ..preprocess import RESIZE_NAME, resize_frame
 from . import clean, sync
 
@@ -352,7 +353,7 @@ def remux(src, dst: Path, times: np.ndarray) -> None:
     import av
     from fractions import Fraction
 
-    raw = Path(src.video).suffix.lower() in {".h264", ".264", ".avc"}
+    raw = Path(src.video).suffix.lower() in RAW_SUFFIXES
     with av.open(str(src.video), format="h264" if raw else None) as inp:
         s_in = inp.streams.video[0]
         # Keep the source's time base so every pts (the host-clock exposure start) survives exactly;
