@@ -14,6 +14,19 @@ from pathlib import Path
 from .errors import InputError, OutputExistsError
 
 
+def _umask() -> int:
+    old = os.umask(0)
+    os.umask(old)
+    return old
+
+
+def _publish(tmp: Path, final: Path, mode: int) -> None:
+    # mkdtemp/mkstemp create owner-only (0700/0600) paths; give the result the permissions a
+    # plain mkdir/open would have, so a dataset or report is as readable as any other file.
+    os.chmod(tmp, mode & ~_umask())
+    os.replace(tmp, final)
+
+
 @contextlib.contextmanager
 def atomic_dir(final: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
     """Yield a fresh temporary folder that becomes ``final`` when the block ends without error."""
@@ -29,7 +42,7 @@ def atomic_dir(final: str | Path, *, overwrite: bool = False) -> Iterator[Path]:
         raise
     if final.exists():  # only reachable with overwrite=True
         shutil.rmtree(final) if final.is_dir() else final.unlink()
-    os.replace(tmp, final)
+    _publish(tmp, final, 0o777)
 
 
 @contextlib.contextmanager
@@ -47,7 +60,7 @@ def atomic_file(final: str | Path, *, overwrite: bool = True) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    os.replace(tmp, final)
+    _publish(tmp, final, 0o666)
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
@@ -65,3 +78,7 @@ def read_json(path: str | Path, *, missing: str) -> object:
         return json.loads(path.read_text(encoding="utf-8-sig"))  # -sig: editors on Windows add a BOM
     except json.JSONDecodeError as e:
         raise InputError(path, f"not valid JSON: {e.msg}", line=e.lineno, column=e.colno) from None
+    except UnicodeDecodeError as e:
+        raise InputError(path, f"not UTF-8 text (byte {e.start})") from None
+    except OSError as e:
+        raise InputError(path, f"cannot read: {e.strerror or e}") from None
