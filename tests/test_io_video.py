@@ -90,8 +90,10 @@ def test_pts_file_errors(tmp_path):
         read_pts_file(write_pts_raw(tmp_path / "a.pts", "0\n33\n"))
     with pytest.raises(InputError, match=r"b\.pts:3: not a timestamp in ms: 'x'"):
         read_pts_file(write_pts_raw(tmp_path / "b.pts", "# timecode format v2\n0\nx\n"))
-    with pytest.raises(InputError, match=r"c\.pts:4: timestamps go backwards"):
+    with pytest.raises(InputError, match=r"c\.pts:4: timestamps must increase"):
         read_pts_file(write_pts_raw(tmp_path / "c.pts", "# timecode format v2\n0\n33\n20\n"))
+    with pytest.raises(InputError, match=r"d\.pts:4: timestamps must increase"):  # a repeated time
+        read_pts_file(write_pts_raw(tmp_path / "d.pts", "# timecode format v2\n0\n33\n33\n"))
 
 
 def write_pts_raw(path, text):

@@ -38,8 +38,8 @@ def read_pts_file(path: str | Path) -> np.ndarray:
             raise InputError(path, f"not a timestamp in ms: {s!r}", line=n) from None
         if not np.isfinite(v):
             raise InputError(path, f"not a finite timestamp: {s!r}", line=n)
-        if out and v < out[-1][0]:
-            raise InputError(path, f"timestamps go backwards ({out[-1][0]} then {v} ms)", line=n)
+        if out and v <= out[-1][0]:
+            raise InputError(path, f"timestamps must increase ({out[-1][0]} then {v} ms)", line=n)
         out.append((v, n))
     if not out:
         raise InputError(path, "pts file holds no timestamps", line=1)

@@ -36,7 +36,7 @@ class VideoWriter:
         self.width, self.height = int(width), int(height)
         self.time_base = Fraction(time_base)
         # bitexact keeps the encoder/library version strings and any clock out of the container.
-        self._container = av.open(str(self.path), mode="w", format="mp4", options={"fflags": "+bitexact", "movie_timescale": "90000"})
+        self._container = av.open(str(self.path), mode="w", format="mp4", options={"fflags": "+bitexact", "movie_timescale": str(self.time_base.denominator)})
         stream = self._container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
         stream.width, stream.height = self.width, self.height
         stream.pix_fmt = "yuv420p"
