@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -35,8 +35,13 @@ class Dataset:
     path: Path
     info: dict[str, Any]
     camera: str
-    frames: pd.DataFrame  # valid rows of ``camera``; index 0..N-1 ("row")
+    frames: pd.DataFrame  # valid rows of ``camera``; index 0..N-1 ("row"); never changed after opening
     images: np.ndarray  # the whole cache, memory-mapped, uint8 (M, H, W, 3)
+
+    def __post_init__(self) -> None:
+        # Columns read for every batch, turned into arrays once instead of per call.
+        self._xyz = self.frames[list(TARGETS)].to_numpy(np.float32)
+        self._cache_index = self.frames["cache_index"].to_numpy(np.int64)
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -57,12 +62,10 @@ class Dataset:
 
     def targets(self, rows: np.ndarray | None = None) -> np.ndarray:
         """(n, 3) float32 tip positions x, y, z in mm."""
-        xyz = self.frames[list(TARGETS)].to_numpy(np.float32)
-        return xyz if rows is None else xyz[rows]
+        return self._xyz if rows is None else self._xyz[rows]
 
     def cache_index(self, rows: np.ndarray | None = None) -> np.ndarray:
-        ci = self.frames["cache_index"].to_numpy(np.int64)
-        return ci if rows is None else ci[rows]
+        return self._cache_index if rows is None else self._cache_index[rows]
 
     def read_images(self, rows: np.ndarray) -> np.ndarray:
         """uint8 (n, H, W, 3) for ``rows`` (in the given order); one sorted memmap read."""
@@ -222,8 +225,3 @@ def shard(batch: np.ndarray, rank: int, world: int) -> np.ndarray:
     """This rank's contiguous part of a global batch (all parts together are the batch)."""
     return np.array_split(batch, world)[rank]
 
-
-def iter_batches(ds: Dataset, batch_list: list[np.ndarray]) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Yield ``(rows, uint8 images NHWC, float32 targets mm)`` per batch."""
-    for b in batch_list:
-        yield b, ds.read_images(b), ds.targets(b)

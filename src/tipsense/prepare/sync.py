@@ -382,6 +382,7 @@ def refine_offset(
 
     grid = offset0 + np.arange(-window_s, window_s + step_s / 2, step_s)
     tracked = np.all(np.isfinite(tip_pos), axis=1)
+    mt, tp = mocap_t[tracked], tip_pos[tracked]  # the tracked samples, once (hot loop below)
     total = np.zeros(grid.size)
     used = 0
     for th, f in zip(frame_t_host, features):
@@ -403,7 +404,7 @@ def refine_offset(
         nb_idx = nb[rows][pick[rows]].reshape(-1, REFINE_K)
         for g, o in enumerate(grid):
             tm = th_ok - o
-            p = np.stack([np.interp(tm, mocap_t[tracked], tip_pos[tracked, c]) for c in range(3)], axis=1)
+            p = np.stack([np.interp(tm, mt, tp[:, c]) for c in range(3)], axis=1)
             total[g] += float(np.sum((p[rows] - p[nb_idx].mean(axis=1)) ** 2))
         used += int(rows.sum())
     if used == 0 or total.max() <= 0:
