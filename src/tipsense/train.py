@@ -328,7 +328,9 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
             raise InputError(ds.path / "meta" / "info.json", "fingerprint differs from the dataset this run was trained on")
         split_obj = D.read_split(out / "split.json")
         norm, targets = state["normalization"], state["targets"]
-        history = _read_metrics(out)
+        # metrics.csv is written before the checkpoint: rows past the checkpoint's epoch belong to
+        # an epoch that is about to be trained again.
+        history = [h for h in _read_metrics(out) if h["epoch"] <= state["epoch"]]
     else:
         ds = D.open_dataset(dataset, camera=camera)
         split_obj = D.make_split(ds, split, seed=seed)
