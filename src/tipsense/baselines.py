@@ -92,6 +92,9 @@ def evaluate_baseline(method: str, dataset: str | Path, *, split: str | dict = "
     ds = D.open_dataset(dataset, camera=camera)
     split_obj = D.make_split(ds, split, seed=seed) if isinstance(split, str) else split
     tr, te = D.split_rows(ds, split_obj, "train"), D.split_rows(ds, split_obj, part)
+    for name, rows in (("train", tr), (part, te)):
+        if len(rows) == 0:
+            raise InputError(ds.path, f"the split's {name} part has no frames in this dataset (is the split from another dataset?)")
     p = fit_predict(method, ds, tr, te, seed=seed)
     df = ds.frames.iloc[te][["trajectory", "x", "y", "z"]].reset_index(drop=True)
     df[["px", "py", "pz"]] = p

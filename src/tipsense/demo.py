@@ -15,11 +15,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 from rich.console import Console
 
 from .errors import OutputExistsError, TipsenseError
+from .metrics import position_metrics
 
 
 @dataclass
@@ -64,7 +64,10 @@ def _step(console: Console, n: int, total: int, text: str) -> float:
 def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     from .baselines import evaluate_baseline
     from .bench import run_bench
-    from .evaluate import evaluate_run, predict_dataset
+    from .evaluate import predict_dataset
+    from .metrics import prediction_metrics
+    from .models import read_model_meta
+    from .report import write_report
     from .export import export_onnx
     from .live import run_live
     from .prepare.build import prepare_dataset
@@ -94,7 +97,9 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     timings["train"] = time.perf_counter() - t0
 
     t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")
-    metrics = evaluate_run(run, dataset)
+    predictions = predict_dataset(run, dataset)
+    metrics = prediction_metrics(predictions, split="test")
+    write_report(run, predictions, metrics, read_model_meta(run))
     split = json.loads((run / "split.json").read_text())
     # The baselines are fitted and judged on exactly the model's split.
     baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed) for name in ("mean", "werner")}
@@ -120,7 +125,6 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     from .annotate import write_annotated_video
     from .demo_report import write_demo_report
 
-    predictions = predict_dataset(run, dataset)
     test_pred = predictions[(predictions["trajectory"] == test_traj) & (predictions["camera"] == "cam0")]
     video = write_annotated_video(session_dir / "cam0.mp4", test_pred, out / "test_trajectory.mp4")
     timings["report"] = time.perf_counter() - t0
@@ -158,12 +162,10 @@ def _live_vs_truth(live_jsonl: Path, session_dir: Path) -> dict:
     flash = json.loads((session_dir / "truth" / "truth.json").read_text())["flash"]
     joined["flash"] = (joined["t"] + 0.05 >= flash["on_host_s"]) & (joined["t"] <= flash["off_host_s"] + 0.1)
     settled = joined[joined["t"] > flash["off_host_s"] + 0.1]
-    err = np.sqrt(((settled[["px", "py", "pz"]].to_numpy() - settled[["x", "y", "z"]].to_numpy()) ** 2).sum(axis=1))
+    if settled.empty:
+        raise TipsenseError(f"{live_jsonl}: no live pose after the sync flash to compare with the truth")
+    euclid = position_metrics(settled[["x", "y", "z"]].to_numpy(), settled[["px", "py", "pz"]].to_numpy())["euclid_mm"]
     return {
         "frame": joined,
-        "summary": {
-            "tracked_frames": int(len(settled)),
-            "euclid_mm_mean": float(err.mean()) if len(err) else float("nan"),
-            "euclid_mm_p95": float(np.percentile(err, 95)) if len(err) else float("nan"),
-        },
+        "summary": {"tracked_frames": int(len(settled)), "euclid_mm_mean": euclid["mean"], "euclid_mm_p95": euclid["p95"]},
     }

@@ -63,7 +63,7 @@ def _live_plot(live: pd.DataFrame, out_png: Path) -> Path:
 def _error_rows(metrics: dict, baselines: dict) -> list[list[object]]:
     def row(name: str, m: dict) -> list[object]:
         mse = m["mse_mm2"]
-        return [name, mse["x"], mse["y"], mse["z"], mse["x"] + mse["y"] + mse["z"],
+        return [name, mse["x"], mse["y"], mse["z"], m["mse_sum_mm2"],
                 m["euclid_mm"]["mean"], m["euclid_mm"]["median"], m["euclid_mm"]["p95"]]
 
     rows = [row("SimpleCNN (seed recipe)", metrics)]
@@ -123,9 +123,9 @@ def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Pa
     metrics, baselines = summary["metrics"], summary["baselines"]
     doc.table(["model", "MSE x (mm²)", "MSE y", "MSE z", "MSE sum", "mean error (mm)", "median", "p95"],
               _error_rows(metrics, baselines))
-    model_mse = sum(metrics["mse_mm2"].values())
+    model_mse = metrics["mse_sum_mm2"]
     if "mean" in baselines:
-        ratio = sum(baselines["mean"]["mse_mm2"].values()) / max(model_mse, 1e-12)
+        ratio = baselines["mean"]["mse_sum_mm2"] / max(model_mse, 1e-12)
         doc.paragraph(f"SimpleCNN's Euclidean MSE is {ratio:.1f}x lower than predicting the training mean.")
     for png in sorted((out / "run" / "plots").glob("*.png")):
         doc.image(png.relative_to(out), png.stem.replace("_", " "))

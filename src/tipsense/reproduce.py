@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -171,4 +171,4 @@ def render(results: dict[str, Any], *, quick: bool) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["reproduce", "Settings", "QUICK", "FULL", "render", "replace"]
+__all__ = ["reproduce", "Settings", "QUICK", "FULL", "render"]

@@ -38,9 +38,9 @@ def demo(
     table.add_row("RMSE (mm)", *(f"{m['rmse_mm'][a]:.3f}" for a in "xyz"))
     table.add_row("MSE (mm²)", *(f"{m['mse_mm2'][a]:.3f}" for a in "xyz"))
     console.print(table)
-    mean_mse = sum(summary["baselines"]["mean"]["mse_mm2"].values()) if "mean" in summary["baselines"] else float("nan")
+    ratio = summary["baselines"]["mean"]["mse_sum_mm2"] / max(m["mse_sum_mm2"], 1e-12)
     console.print(f"mean Euclidean error {m['euclid_mm']['mean']:.2f} mm (p95 {m['euclid_mm']['p95']:.2f} mm); "
-                  f"{mean_mse / max(sum(m['mse_mm2'].values()), 1e-12):.1f}x lower MSE than the mean baseline")
+                  f"{ratio:.1f}x lower MSE than the mean baseline")
     onnx1 = [r for r in summary["bench"]["results"] if r["backend"] == "onnxruntime" and r["threads"] == 1]
     if onnx1:
         console.print(f"latency (ONNX Runtime, 1 thread): {onnx1[0]['p50_ms']['total']:.2f} ms per frame end to end, "
