@@ -245,6 +245,28 @@ def test_run_on_simulated_video_tracks_the_truth(tmp_path_factory, tiny_study, t
     assert rmse[0] < 0.3 * want[:, 0].std() and rmse[2] < 0.5 * want[:, 2].std()
 
 
+def test_unplugged_device_error_counts_as_a_lost_camera(run, clip, capsys):
+    from tipsense.live import _AvSource
+
+    class Unplugged(_AvSource):
+        """The real decoder; after 5 frames, the error PyAV raises when a V4L2 device is pulled."""
+
+        pulled = False
+
+        def frames(self):
+            for k, fr in enumerate(super().frames()):
+                if k == 5 and not self.pulled:
+                    self.pulled = True
+                    raise OSError(19, "No such device")
+                yield fr
+
+    src = Unplugged(str(clip), live=True)
+    src.open()
+    stats = run_live(run, src, out="-", max_frames=N + 5, reopen_s=2.0)
+    assert stats["reopened"] >= 1 and stats["frames"] == N + 5
+    assert len(read_jsonl(capsys.readouterr().out)) == N + 5
+
+
 def test_lost_camera_is_reopened_then_given_up(run, clip, tmp_path, capsys):
     from tipsense.live import _AvSource
 

@@ -347,40 +347,55 @@ def make_sink(out: str):
 
 
 def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fast: bool, reopen_s: float) -> None:
-    """Capture thread: read frames into ``slot``; pace files at their own rate unless ``fast``."""
+    """Capture thread: read frames into ``slot``; pace files at their own rate unless ``fast``.
+
+    A live source that stops delivering (stream ended, device unplugged, pipeline died) is
+    reopened every half second; the run gives up when no frame has come for ``reopen_s``.
+    """
+    import av
+
     start_wall = start_t = None
+    lost_since = None
     try:
         while not stop.is_set():
-            for fr in source.frames():
-                if stop.is_set():
-                    return
-                if fr.image is None:
-                    state["corrupt"] += 1
-                    continue
-                state["captured"] += 1
-                if not source.live and not fast:
-                    if start_wall is None:
-                        start_wall, start_t = time.perf_counter(), fr.t
-                    delay = start_wall + (fr.t - start_t) - time.perf_counter()
-                    if delay > 0:
-                        stop.wait(delay)
-                    fr.captured = time.perf_counter()
-                slot.put(fr)
+            try:
+                for fr in source.frames():
+                    if stop.is_set():
+                        return
+                    if fr.image is None:
+                        state["corrupt"] += 1
+                        continue
+                    state["captured"] += 1
+                    lost_since = None
+                    if not source.live and not fast:
+                        if start_wall is None:
+                            start_wall, start_t = time.perf_counter(), fr.t
+                        delay = start_wall + (fr.t - start_t) - time.perf_counter()
+                        if delay > 0:
+                            stop.wait(delay)
+                        fr.captured = time.perf_counter()
+                    slot.put(fr)
+            except (OSError, av.FFmpegError):
+                if not source.live:
+                    raise
+                # An unplugged V4L2 device raises instead of ending its stream: same as lost.
             if not source.live:
                 return  # end of file: the run ends cleanly
-            # A camera went away: reopen until it is back or reopen_s has passed.
             source.close()
-            deadline = time.monotonic() + reopen_s
+            lost_since = lost_since or time.monotonic()
+            last_error = "it stopped delivering frames"
             while not stop.is_set():
+                # Wait before every attempt: a pipeline that opens but dies at once must not spin.
+                stop.wait(0.5)
+                if time.monotonic() - lost_since > reopen_s:
+                    state["error"] = TipsenseError(f"camera lost and not back within {reopen_s:g} s: {last_error}")
+                    return
                 try:
                     source.open()
                     state["reopened"] += 1
                     break
                 except TipsenseError as e:
-                    if time.monotonic() > deadline:
-                        state["error"] = TipsenseError(f"camera lost and not back within {reopen_s:g} s: {e}")
-                        return
-                    stop.wait(0.5)
+                    last_error = str(e)
     except Exception as e:  # surfaced by the main thread; a dead capture thread must not hang the run
         state["error"] = e
     finally:
