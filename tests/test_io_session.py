@@ -94,7 +94,12 @@ def test_named_video_missing(folder):
         load_session(folder)
 
 
-def test_bad_base_pose(folder):
-    (folder / "session.json").write_text('{"mocap": {"base_pose": {"p": [0, 0]}}}')
+@pytest.mark.parametrize("pose", [
+    '{"p": [0, 0]}',  # too short
+    '{"p": ["a", 0, 0], "q": [0, 0, 0, 1]}',  # not a number
+    '{"p": [0, 0, 0], "q": [0, 0, 0, 0]}',  # no rotation
+])
+def test_bad_base_pose(folder, pose):
+    (folder / "session.json").write_text('{"mocap": {"base_pose": %s}}' % pose)
     with pytest.raises(InputError, match="base_pose must be"):
         load_session(folder)

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,15 @@ def _camera(folder: Path, sj: Path, name: str, spec) -> CameraSource:
     return CameraSource(video=video, pts=pts, exposure_s=None if exp is None else float(exp))
 
 
+def _valid_base_pose(pose) -> bool:
+    def numbers(v, n):
+        return isinstance(v, list) and len(v) == n and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+
+    return (isinstance(pose, dict) and numbers(pose.get("p"), 3) and numbers(pose.get("q"), 4)
+            and math.hypot(*pose["q"]) > 1e-6)
+
+
 def load_session(folder: str | Path) -> Session:
     """The resolved session; InputError for a missing folder, video or mocap file, or bad JSON."""
     folder = Path(folder)
@@ -101,10 +111,9 @@ def load_session(folder: str | Path) -> Session:
     if not mocap_file.is_file():
         raise InputError(mocap_file, "mocap file not found (a Motive CSV export is needed)")
     base_pose = mocap.get("base_pose")
-    if base_pose is not None:
-        p, q = base_pose.get("p") if isinstance(base_pose, dict) else None, base_pose.get("q") if isinstance(base_pose, dict) else None
-        if not (isinstance(p, list) and len(p) == 3 and isinstance(q, list) and len(q) == 4):
-            raise InputError(sj, "mocap.base_pose must be {\"p\": [x, y, z], \"q\": [qx, qy, qz, qw]}")
+    if base_pose is not None and not _valid_base_pose(base_pose):
+        raise InputError(sj, "mocap.base_pose must be {\"p\": [x, y, z] (mm), \"q\": [qx, qy, qz, qw]} "
+                             "with finite numbers and a non-zero quaternion")
     servo = cfg.get("servo", "servo.csv" if (folder / "servo.csv").is_file() else None)
     servo_file = None
     if servo:
