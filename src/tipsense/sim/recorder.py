@@ -165,7 +165,8 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
     # --- servo log (host clock, ~50 Hz with scheduling jitter)
     n_s = int(grid[-1] * SERVO_HZ)
     t_s = np.sort(np.arange(n_s) / SERVO_HZ + rng.uniform(0, 0.002, n_s))
-    idx = np.minimum(np.searchsorted(grid, t_s), len(grid) - 1)
+    idx = np.clip(np.searchsorted(grid, t_s), 1, len(grid) - 1)
+    idx -= (t_s - grid[idx - 1]) < (grid[idx] - t_s)  # the nearest physics sample, not the next one
     pd.DataFrame({"t": t_s, "goal_deg": goal[idx], "present_deg": present[idx]}).to_csv(
         folder / "servo.csv", index=False, float_format="%.4f"
     )
