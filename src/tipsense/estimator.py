@@ -67,7 +67,8 @@ class _TorchBackend:
         self.t_std = torch.tensor(targets.get("std") or [1.0] * n, dtype=torch.float32, device=self.device)
 
     def prepare(self, images: np.ndarray):
-        x = to_unit_float(images).to(self.device)
+        # uint8 to the device first: a quarter of the bytes of float32 cross to a GPU.
+        x = to_unit_float(self.torch.as_tensor(images).to(self.device))
         return normalize(x, self.mean, self.std)
 
     def infer(self, x) -> np.ndarray:
