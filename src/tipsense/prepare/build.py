@@ -229,7 +229,6 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
     # may choose within the flash window but never overrule it.
     window = half + 0.001
     feats, times = [], []
-    center = 0.5 * (off_lo + off_hi)
     for cam, st in streams.items():
         f = cam_flash[cam]
         usable = ~f.lit
@@ -238,7 +237,7 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
             continue
         feats.append(sync.image_features(st.thumbs[usable]))
         times.append(st.t[usable])
-    ref = sync.refine_offset(times, feats, t_m, tip_B, center, window_s=window) if feats else None
+    ref = sync.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
     ratio = min(f.drop_ratio for f in cam_flash.values())
     flash_conf = float(1.0 - 1.0 / ratio) if np.isfinite(ratio) else 1.0
     if ref is not None and ref.sharpness > 0.02:
@@ -334,7 +333,7 @@ def _labels(ls, st: Stream, segments, t_m, sync_res, blackout, lit) -> pd.DataFr
     return df
 
 
-def _blackout_interval(t_m: np.ndarray, tip_B: np.ndarray, run) -> tuple[float, float] | None:
+def _blackout_interval(t_m: np.ndarray, run) -> tuple[float, float] | None:
     """The blackout as a gap on the mocap clock: from the last tracked sample before it to the
     first tracked one after."""
     if run is None:
@@ -458,7 +457,7 @@ def prepare_dataset(
                     a = int(np.searchsorted(t_m, sres["mocap_blackout_s"][0]))
                     b = int(np.searchsorted(t_m, sres["mocap_blackout_s"][1]))
                     run = (a, b)
-                blackout = _blackout_interval(t_m, tip_B, run)
+                blackout = _blackout_interval(t_m, run)
                 tdir = tmp / "trajectories" / ls.id
                 tdir.mkdir(parents=True)
                 frames = []
