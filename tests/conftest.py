@@ -1,21 +1,22 @@
-"""Shared test fixtures: where ../shared lives, and a fast single-threaded torch."""
+"""Shared test fixtures: the real samples kept in tests/data, and a fast single-threaded torch."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("TIPSENSE_SHARED", REPO.parent / "shared"))
-MOTIVE_SAMPLES = SHARED / "samples" / "motive"
+# Every file a test reads lives in the repository: a user's clone has no ../shared beside it.
+# New real samples arrive in ../shared/samples/ on the project's machines and are copied here.
+DATA = REPO / "tests" / "data"
+MOTIVE_SAMPLES = DATA / "motive"
 
 
 @pytest.fixture(scope="session")
 def motive_samples() -> Path:
     if not MOTIVE_SAMPLES.is_dir():
-        pytest.fail(f"real Motive samples not found at {MOTIVE_SAMPLES} (set TIPSENSE_SHARED)")
+        pytest.fail(f"real Motive samples not found at {MOTIVE_SAMPLES}")
     return MOTIVE_SAMPLES
 
 
