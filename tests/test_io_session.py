@@ -103,3 +103,52 @@ def test_bad_base_pose(folder, pose):
     (folder / "session.json").write_text('{"mocap": {"base_pose": %s}}' % pose)
     with pytest.raises(InputError, match="base_pose must be"):
         load_session(folder)
+
+
+def test_units_condition_recorded(folder):
+    (folder / "session.json").write_text(json.dumps(
+        {"mocap": {"units": "cm"}, "condition": "payload", "recorded": "2026-03-01T14:05:00"}))
+    s = load_session(folder)
+    assert (s.mocap_units, s.condition, s.recorded) == ("cm", "payload", "2026-03-01T14:05:00")
+
+
+def test_units_condition_recorded_absent(folder):
+    s = load_session(folder)
+    assert (s.mocap_units, s.condition, s.recorded) == (None, None, None)
+
+
+@pytest.mark.parametrize("cfg, message", [
+    ({"finger": "A"}, 'key finger: expected an object, got "A"'),
+    ({"mocap": {"file": 5}}, "key mocap.file: expected a non-empty string, got 5"),
+    ({"mocap": 3}, "key mocap: expected an object"),
+    ({"mocap": {"units": "inch"}}, 'key mocap.units: expected one of "mm", "m", "cm", got "inch"'),
+    ({"mocap": {"tip": ["tip"]}}, "key mocap.tip: expected a non-empty string"),
+    ({"cameras": []}, "key cameras: expected a non-empty object"),
+    ({"cameras": {"cam0": 7}}, "key cameras.cam0: expected a file name"),
+    ({"cameras": {"cam0": {"pts": "a.pts"}}}, 'key cameras.cam0: expected "video"'),
+    ({"cameras": {"cam0": {"video": "cam0.mp4", "exposure_s": -1}}},
+     "key cameras.cam0.exposure_s: expected a positive number of seconds, got -1"),
+    ({"cameras": {"cam0": {"video": "cam0.mp4", "exposure_s": True}}}, "key cameras.cam0.exposure_s"),
+    ({"servo": 1}, "key servo: expected a file name or null, got 1"),
+    ({"notes": None}, "key notes: expected a string, got null"),
+    ({"condition": ""}, 'key condition: expected a non-empty string, got ""'),
+    ({"recorded": "yesterday"}, 'key recorded: expected an ISO 8601 time'),
+    ({"finger": {"marker": "yes"}}, 'key finger.marker: expected true or false, got "yes"'),
+    ({"schema": 1}, "key schema: expected a string, got 1"),
+])
+def test_wrong_type_names_file_and_key(folder, cfg, message):
+    (folder / "session.json").write_text(json.dumps(cfg))
+    with pytest.raises(InputError) as e:
+        load_session(folder)
+    assert str(e.value).startswith(f"{folder / 'session.json'}: ")
+    assert message in str(e.value)
+
+
+def test_unknown_keys_warn_and_are_ignored(folder, capsys):
+    (folder / "session.json").write_text(json.dumps(
+        {"mocpa": {}, "mocap": {"fiel": "x.csv"}, "finger": {"colour": "black"}}))
+    s = load_session(folder)
+    err = capsys.readouterr().err
+    assert "warning:" in err and "unknown key mocpa" in err and "unknown key mocap.fiel" in err
+    assert "colour" not in err  # finger is the lab's own description
+    assert s.mocap_file == folder / "mocap.csv" and s.finger == {"colour": "black"}

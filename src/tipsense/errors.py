@@ -5,6 +5,7 @@ The CLI turns any TipsenseError into one line on stderr and a non-zero exit; any
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 
@@ -52,3 +53,8 @@ class OutputExistsError(TipsenseError):
     def __init__(self, path: str | Path):
         self.path = Path(path)
         super().__init__(f"{self.path}: already exists; choose another --out or remove it first")
+
+
+def warn(message: str) -> None:
+    """A problem worth knowing that does not stop the work: one ``warning: ...`` line on stderr."""
+    print(f"warning: {message}", file=sys.stderr, flush=True)

@@ -3,12 +3,14 @@
 
 from __future__ import annotations
 
+import json
 import math
 import re
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
-from ..errors import InputError
+from ..errors import InputError, warn
 from ..fsutil import read_json
 
 SCHEMA = "tipsense.session/1"
@@ -35,21 +37,102 @@ class Session:
     finger: dict = field(default_factory=dict)
     notes: str = ""
     config: dict = field(default_factory=dict)  # session.json as read ({} when absent)
+    mocap_units: str | None = None  # "mm" | "m" | "cm" from mocap.units; None: the export's own row
+    condition: str | None = None  # what the take did ("free", "contact", ...); None when not said
+    recorded: str | None = None  # ISO 8601 start of the recording, when session.json gives one
+
+
+# --- session.json schema: every key's expected JSON type, checked where the file enters.
+MOCAP_UNITS = ("mm", "m", "cm")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_iso_time(v) -> bool:
+    try:
+        datetime.fromisoformat(v)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+# key -> (test, what the error says was expected)
+_OBJECT = (lambda v: isinstance(v, dict), "an object")
+_STRING = (lambda v: isinstance(v, str), "a string")
+_NONEMPTY = (lambda v: isinstance(v, str) and v.strip() != "", "a non-empty string")
+_TOP_KEYS = {
+    "schema": _STRING,
+    "cameras": (lambda v: isinstance(v, dict) and bool(v), 'a non-empty object such as {"cam0": "cam0.mp4"}'),
+    "mocap": (lambda v: isinstance(v, (dict, str)), 'an object such as {"file": "mocap.csv", "tip": "tip"}'),
+    "servo": (lambda v: v is None or isinstance(v, str), "a file name or null"),
+    "finger": _OBJECT,  # the build's description; its own keys are the lab's (build, marker, ...)
+    "notes": _STRING,
+    "condition": _NONEMPTY,
+    "recorded": (lambda v: isinstance(v, str) and _is_iso_time(v), 'an ISO 8601 time such as "2026-03-01T14:05:00"'),
+}
+_MOCAP_KEYS = {
+    "file": _NONEMPTY,
+    "tip": _NONEMPTY,
+    "base": _NONEMPTY,
+    "base_pose": _OBJECT,  # its content is checked by _valid_base_pose
+    "units": (lambda v: v in MOCAP_UNITS, "one of " + ", ".join(f'"{u}"' for u in MOCAP_UNITS)),
+}
+_CAMERA_KEYS = {
+    "video": _NONEMPTY,
+    "pts": _NONEMPTY,
+    "exposure_s": (lambda v: _is_number(v) and math.isfinite(v) and v > 0, "a positive number of seconds"),
+}
+_FINGER_KEYS = {"build": _STRING, "marker": (lambda v: isinstance(v, bool), "true or false")}
+
+
+def _check_keys(sj: Path, cfg: dict, schema: dict, prefix: str = "", open_ended: bool = False) -> None:
+    """InputError for the first key of a known name holding the wrong type; a warning for unknown
+    keys (a typo such as "mocpa" would otherwise be silently ignored), unless ``open_ended``."""
+    for key, value in cfg.items():
+        rule = schema.get(key)
+        if rule is None:
+            if not open_ended:
+                warn(f"{sj}: unknown key {prefix}{key} (ignored)")
+            continue
+        test, expected = rule
+        if not test(value):
+            raise InputError(sj, f"key {prefix}{key}: expected {expected}, got {json.dumps(value)}")
+
+
+def check_session_json(sj: Path, cfg) -> None:
+    """Validate a parsed session.json against the schema of docs/formats.md."""
+    if not isinstance(cfg, dict):
+        raise InputError(sj, "session.json must hold a JSON object", line=1)
+    _check_keys(sj, cfg, _TOP_KEYS)
+    schema = cfg.get("schema", SCHEMA)
+    if schema != SCHEMA:
+        raise InputError(sj, f"unknown schema {schema!r} (this tipsense reads {SCHEMA!r})")
+    if isinstance(cfg.get("mocap"), dict):
+        _check_keys(sj, cfg["mocap"], _MOCAP_KEYS, "mocap.")
+    if isinstance(cfg.get("finger"), dict):
+        _check_keys(sj, cfg["finger"], _FINGER_KEYS, "finger.", open_ended=True)
+    for name, spec in (cfg.get("cameras") or {}).items():
+        if isinstance(spec, dict):
+            if "video" not in spec:
+                raise InputError(sj, f'key cameras.{name}: expected "video" (the file name), got {json.dumps(spec)}')
+            _check_keys(sj, spec, _CAMERA_KEYS, f"cameras.{name}.")
+        elif not (isinstance(spec, str) and spec.strip()):
+            raise InputError(sj, f'key cameras.{name}: expected a file name or {{"video": ..., "pts": ...}}, '
+                                 f"got {json.dumps(spec)}")
 
 
 def _camera(folder: Path, sj: Path, name: str, spec) -> CameraSource:
+    """One camera's files (``spec`` already passed check_session_json)."""
     if isinstance(spec, str):
         spec = {"video": spec}
-    if not isinstance(spec, dict) or not isinstance(spec.get("video"), str):
-        raise InputError(sj, f"cameras.{name}: expected a file name or {{\"video\": ..., \"pts\": ...}}")
     video = folder / spec["video"]
     pts = spec.get("pts")
     pts = folder / pts if isinstance(pts, str) else None
     if pts is None and video.suffix.lower() == ".h264" and video.with_suffix(".pts").is_file():
         pts = video.with_suffix(".pts")
     exp = spec.get("exposure_s")
-    if exp is not None and (not isinstance(exp, (int, float)) or exp <= 0):
-        raise InputError(sj, f"cameras.{name}.exposure_s must be a positive number of seconds, got {exp!r}")
     if not video.is_file():
         raise InputError(video, f"camera {name}: video file not found (named in {sj.name})")
     if pts is not None and not pts.is_file():
@@ -75,17 +158,11 @@ def load_session(folder: str | Path) -> Session:
     cfg: dict = {}
     if sj.is_file():
         cfg = read_json(sj, missing="session.json")
-        if not isinstance(cfg, dict):
-            raise InputError(sj, "session.json must hold a JSON object", line=1)
-        schema = cfg.get("schema", SCHEMA)
-        if schema != SCHEMA:
-            raise InputError(sj, f"unknown schema {schema!r} (this tipsense reads {SCHEMA!r})")
+        check_session_json(sj, cfg)
 
     cams_cfg = cfg.get("cameras")
     cameras: dict[str, CameraSource] = {}
     if cams_cfg is not None:
-        if not isinstance(cams_cfg, dict) or not cams_cfg:
-            raise InputError(sj, "cameras must be an object such as {\"cam0\": \"cam0.mp4\"}")
         for name, spec in cams_cfg.items():
             cameras[name] = _camera(folder, sj, name, spec)
     else:
@@ -105,8 +182,6 @@ def load_session(folder: str | Path) -> Session:
     mocap = cfg.get("mocap", {})
     if isinstance(mocap, str):
         mocap = {"file": mocap}
-    if not isinstance(mocap, dict):
-        raise InputError(sj, "mocap must be an object such as {\"file\": \"mocap.csv\", \"tip\": \"tip\"}")
     mocap_file = folder / mocap.get("file", "mocap.csv")
     if not mocap_file.is_file():
         raise InputError(mocap_file, "mocap file not found (a Motive CSV export is needed)")
@@ -132,4 +207,7 @@ def load_session(folder: str | Path) -> Session:
         finger=dict(cfg.get("finger") or {}),
         notes=str(cfg.get("notes") or ""),
         config=cfg,
+        mocap_units=mocap.get("units"),
+        condition=cfg.get("condition").strip() if cfg.get("condition") else None,
+        recorded=cfg.get("recorded"),
     )
