@@ -151,21 +151,23 @@ def test_cli_run_bad_model_folder_exits_non_zero(clip, tmp_path):
 
 
 def test_cli_ctrl_c_flushes_and_exits_zero(run, tmp_path):
-    long_clip = encode_clip(tmp_path / "long.mp4", moving_frames(150))  # 5 s at its own rate
+    # 40 frames one second apart: a file is played at its own rate, so the stream runs for 40 s
+    # of wall time, far longer than any first inference on a loaded machine (the old 5 s clip at
+    # 30 fps could play out, with every frame dropped, before the signal came: a flaky test).
+    long_clip = encode_clip(tmp_path / "long.mp4", moving_frames(40), fps=1)
     out = tmp_path / "poses.csv"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [str(Path(sys.executable).parent / "tipsense"), "run", "--model", str(run), "--source", str(long_clip),
            "--out", "-", "--out", str(out), "--threads", "1"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    first = p.stdout.readline()  # the stream has started
+    first = p.stdout.readline()  # the first pose: the stream is running, the next frame is 1 s away
     assert json.loads(first)["frame"] == 0
-    time.sleep(0.3)
     p.send_signal(signal.SIGINT)
     rest, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     recs = read_jsonl(first + rest)
     stats = json.loads(err.strip().splitlines()[-1])["stats"]
-    assert stats["interrupted"] and 0 < stats["frames"] < 150
+    assert stats["interrupted"] and 0 < stats["frames"] < 40
     assert len(recs) == stats["frames"]
     assert len(pd.read_csv(out)) == stats["frames"]  # the file was flushed and renamed into place
 
