@@ -31,9 +31,11 @@ def test_motive_json(motive_samples):
     j = last_json(run(motive_samples / TD, "--json"))
     assert {k: j[k] for k in ("format_version", "export_rate_hz", "length_units", "rotation_type", "frames")} == {
         "format_version": "1.23", "export_rate_hz": 120.0, "length_units": "Meters", "rotation_type": "Quaternion", "frames": 300}
-    assert j["rigid_bodies"] == {"ernesto_body": {"untracked": 1}}
-    assert j["rigid_body_markers"]["ernesto_body:Marker3"] == {"untracked": 1}
-    assert j["markers"]["ernesto_body:Marker3"] == {"untracked": 0}
+    assert list(j["rigid_bodies"]) == ["ernesto_body"] and j["rigid_bodies"]["ernesto_body"]["untracked"] == 1
+    assert j["rigid_body_markers"]["ernesto_body:Marker3"]["untracked"] == 1
+    assert j["markers"]["ernesto_body:Marker3"]["untracked"] == 0
+    # The file says Meters: ranges are in mm (first row x = 3.717927 m).
+    assert j["position_units"] == "mm" and 3700 < j["rigid_bodies"]["ernesto_body"]["position_range"]["x"][0] < 3720
     assert j["capture_rate_hz"] == 120.0 and abs(j["duration_s"] - 299 / 120) < 1e-9
 
 

@@ -1,4 +1,4 @@
-"""Motive CSV reader: the real samples in ../shared/samples/motive, layout variants made from
+"""Motive CSV reader: the real samples in tests/data/motive, layout variants made from
 them (what other Motive versions and spreadsheets write), and one test per kind of bad input."""
 
 from __future__ import annotations
@@ -11,11 +11,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tipsense.errors import InputError
-from tipsense.io.motive import read_motive
+from tipsense.io.motive import apply_length_units, read_motive
 
 TD = "timeanddoctor__parse_optitrack_csv__test.csv"  # Meters, 1 rigid body + rb markers + markers, CRLF
 HA = "ha5dzs__optitrack-motive-file-converter__test_markers_enabled.csv"  # 18 markers, 360 Hz
 NS = "neuma-script__pool-experiment__optitrack.csv"  # 5 rigid bodies, mm, LF
+PH = "phausamann__rigid-body-motion__optitrack.csv"  # v1.22, no units/rotation rows, Euler, spreadsheet re-save
 NS_DATA_LINE = 8  # first data row of the neuma file (1-based)
 
 
@@ -52,18 +53,69 @@ def assert_same_take(a, b, *, atol=1e-9):
 # --- the real samples -------------------------------------------------------------------------
 
 
-def test_every_sample_reads_with_300_frames(motive_samples):
+def test_every_sample_in_the_folder_reads(motive_samples):
     files = sorted(motive_samples.glob("*.csv"))
-    assert len(files) == 3
-    for f in files:
-        take = read_motive(f)
+    assert {TD, HA, NS, PH} <= {f.name for f in files}
+    for f in files:  # a newly copied real sample is read here before anyone writes its own test
+        assert read_motive(f).meta["frames"] > 0, f.name
+
+
+def test_every_v123_sample_reads_with_300_frames(motive_samples):
+    for sample in (TD, HA, NS):  # the three 300-row excerpts; the v1.22 file has its own test
+        take = read_motive(motive_samples / sample)
         assert take.meta["frames"] == 300
         assert take.meta["format_version"] == "1.23"
         for kind in ("rigid_bodies", "rigid_body_markers", "markers"):
             for name, df in getattr(take, kind).items():
-                assert len(df) == 300, (f.name, name)
+                assert len(df) == 300, (sample, name)
                 assert df["frame"].tolist() == list(range(300))
                 np.testing.assert_allclose(df["t"], np.arange(300) / take.meta["export_rate_hz"])
+
+
+def test_phausamann_v122_without_units_keeps_the_file_numbers(motive_samples):
+    take = read_motive(motive_samples / PH)
+    m = take.meta
+    assert m["format_version"] == "1.22" and m["frames"] == 227 and m["total_exported_frames"] == 227
+    assert (m["capture_rate_hz"], m["export_rate_hz"], m["total_frames_in_take"]) == (240.0, 60.0, 904)
+    # No Length Units row: nothing is assumed, the numbers stay the file's own.
+    assert m["length_units"] is None and m["position_units"] == "file"
+    # No Rotation Type row, and rotations are X, Y, Z only: Euler angles, Motive's default order.
+    assert (m["rotation_type"], m["rotation_type_assumed"]) == ("XYZ", True)
+    assert list(take.rigid_bodies) == ["RigidBody 01", "RigidBody 02"]
+    assert len(take.markers) == 11 and take.rigid_body_markers == {}
+    one = take.body("RigidBody 01")
+    np.testing.assert_allclose(one["t"], np.arange(227) / 60.0)
+    np.testing.assert_allclose(one["t_file"].iloc[:4], [0, 0.016667, 0.033333, 0.05])
+    # First data row: Rotation -5.911591, 29.923708, 2.317891 deg; Position -10.650912, 155.687256, -27.749178.
+    np.testing.assert_allclose(one.loc[0, ["x", "y", "z"]].to_numpy(float), [-10.650912, 155.687256, -27.749178])
+    q = Rotation.from_euler("XYZ", [-5.911591, 29.923708, 2.317891], degrees=True).as_quat()
+    np.testing.assert_allclose(one.loc[0, ["qx", "qy", "qz", "qw"]].to_numpy(float), q, atol=1e-9)
+    assert take.markers["Unlabeled 30390"]["x"].isna().sum() == 173
+    assert np.isnan(take.markers["Unlabeled 30388"].loc[16, "x"])
+
+
+def test_apply_length_units_scales_a_unitless_take(motive_samples):
+    take = read_motive(motive_samples / PH)
+    apply_length_units(take, "cm")
+    assert take.meta["position_units"] == "mm" and take.meta["length_units_applied"] == "Centimeters"
+    np.testing.assert_allclose(take.body("RigidBody 01").loc[0, "x"], -106.50912)
+    np.testing.assert_allclose(take.markers["RigidBody 01:Marker1"].loc[0, "x"], -77.07328)
+    with pytest.raises(ValueError, match="already in mm"):
+        apply_length_units(take, "cm")
+
+
+def test_unitless_absurd_check_judges_the_file_numbers(motive_samples, tmp_path):
+    # Without units, 20000 may be 20 m in mm: read. Once the user says cm it is 200 m: refused.
+    def edit(ls):
+        _set_cell(NS_DATA_LINE + 3, 14, "20000.0")(ls)
+        ls[0] = ls[0].replace(",Length Units,Millimeters", "")
+
+    take = read_motive(bad(tmp_path, motive_samples, edit))
+    assert take.meta["length_units"] is None
+    with pytest.raises(InputError, match=r"bad\.csv:11: Right Forearm: position x = 200000\.0 mm is absurd .* units given as Centimeters"):
+        apply_length_units(take, "cm")
+    with pytest.raises(InputError, match=r"bad\.csv:11: Right Forearm: position x = 200000\.0 \(no Length Units; even as mm\) is absurd"):
+        read_motive(bad(tmp_path, motive_samples, lambda ls: (edit(ls), _set_cell(NS_DATA_LINE + 3, 14, "200000.0")(ls))))
 
 
 def test_timeanddoctor_meters_to_mm_and_frame4_gap(motive_samples):

@@ -17,6 +17,32 @@ def _untracked(df) -> int:
     return int(df[["x", "y", "z"]].isna().any(axis=1).sum())
 
 
+def _position_range(df) -> dict | None:
+    """Min and max per axis over the tracked samples (None when never tracked): what the numbers
+    look like, which is how a user tells the units of an export that does not say them."""
+    xyz = df[["x", "y", "z"]]
+    if xyz.isna().all().all():
+        return None
+    return {a: [float(xyz[a].min()), float(xyz[a].max())] for a in ("x", "y", "z")}
+
+
+def _body(df) -> dict:
+    return {"untracked": _untracked(df), "position_range": _position_range(df)}
+
+
+def _rigid_body_distances(bodies: dict) -> list[dict]:
+    """Median distance between every pair of rigid bodies over the samples where both are tracked
+    (the base-tip distance among them); None when they are never tracked together."""
+    names = list(bodies)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            d = np.linalg.norm(bodies[a][["x", "y", "z"]].to_numpy() - bodies[b][["x", "y", "z"]].to_numpy(), axis=1)
+            d = d[np.isfinite(d)]
+            out.append({"a": a, "b": b, "median": float(np.median(d)) if d.size else None})
+    return out
+
+
 def inspect_motive(path: str | Path) -> dict:
     from .motive import read_motive
 
@@ -31,14 +57,19 @@ def inspect_motive(path: str | Path) -> dict:
         "export_rate_hz": m["export_rate_hz"],
         "capture_start_time": m.get("capture_start_time"),
         "length_units": m["length_units"],
+        # "mm", or "file" when the export has no Length Units row: ranges and distances below are
+        # then the file's own numbers (tipsense prepare needs --units or infers them).
+        "position_units": m["position_units"],
         "rotation_type": m.get("rotation_type"),
+        "rotation_type_assumed": bool(m.get("rotation_type_assumed")),  # no Rotation Type row
         "coordinate_space": m.get("coordinate_space"),
         "frames": m["frames"],
         "total_exported_frames": m.get("total_exported_frames"),
         "duration_s": m["duration_s"],
-        "rigid_bodies": {n: {"untracked": _untracked(d)} for n, d in take.rigid_bodies.items()},
-        "rigid_body_markers": {n: {"untracked": _untracked(d)} for n, d in take.rigid_body_markers.items()},
-        "markers": {n: {"untracked": _untracked(d)} for n, d in take.markers.items()},
+        "rigid_bodies": {n: _body(d) for n, d in take.rigid_bodies.items()},
+        "rigid_body_markers": {n: _body(d) for n, d in take.rigid_body_markers.items()},
+        "markers": {n: _body(d) for n, d in take.markers.items()},
+        "rigid_body_distances": _rigid_body_distances(take.rigid_bodies),
     }
 
 
@@ -143,16 +174,30 @@ def render(summary: dict, console=None) -> None:
         t = Table(title=f"Motive CSV {summary['file']}", show_header=False)
         for k in ("format_version", "take_name", "capture_start_time", "capture_rate_hz", "export_rate_hz",
                   "length_units", "rotation_type", "coordinate_space", "frames", "total_exported_frames", "duration_s"):
-            t.add_row(k, _fmt(summary.get(k)))
+            v = summary.get(k)
+            if k == "length_units" and v is None:
+                v = "unknown (no Length Units row; values below are the file's numbers)"
+            elif k == "rotation_type" and summary.get("rotation_type_assumed"):
+                v = f"{v} (assumed: no Rotation Type row)"
+            t.add_row(k, _fmt(v))
         console.print(t)
         n = summary["frames"]
+        unit = "mm" if summary.get("position_units") == "mm" else "file units"
         b = Table(title="tracked objects")
         for col in ("type", "name", "untracked", "untracked %"):
             b.add_column(col)
+        r = Table(title=f"position range, min .. max ({unit})")
+        for col in ("name", "x", "y", "z"):
+            r.add_column(col)
         for label, key in (("rigid body", "rigid_bodies"), ("rigid body marker", "rigid_body_markers"), ("marker", "markers")):
             for name, v in summary[key].items():
                 b.add_row(label, name, str(v["untracked"]), f"{100 * v['untracked'] / max(n, 1):.1f}")
+                pr = v.get("position_range") or {}
+                r.add_row(name, *(f"{pr[a][0]:.6g} .. {pr[a][1]:.6g}" if a in pr else "-" for a in "xyz"))
         console.print(b)
+        console.print(r)
+        for d in summary.get("rigid_body_distances", []):
+            console.print(f"distance {d['a']} - {d['b']}: median {_fmt(d['median'])} {unit}")
     else:
         title = {"video": "video", "servo": "servo log"}[kind]
         t = Table(title=f"{title} {summary['file']}", show_header=False)

@@ -1,5 +1,8 @@
 """Read OptiTrack Motive CSV exports (format versions 1.21-1.25) into per-body tables in mm.
 
+An export without a Length Units row keeps the file's own numbers (``meta["length_units"]`` is
+None) until the caller knows the unit and calls ``apply_length_units``; nothing assumes metres.
+
 The header rows (metadata, Type, Name, ID, optional Parent, data kind, column names) are parsed
 with the csv module; the data block goes through pandas' C parser so a 10-minute take reads fast.
 """
@@ -47,7 +50,9 @@ class MotiveTake:
 
     Every table has ``frame, t, t_file, x, y, z`` (mm; NaN where untracked); rigid bodies add
     ``qx, qy, qz, qw``; ``mean_marker_error`` (mm) and ``marker_quality`` appear when exported.
-    ``t`` is frame / export rate (s); ``t_file`` is the file's own Time column.
+    ``t`` is frame / export rate (s); ``t_file`` is the file's own Time column. When the export
+    has no Length Units row, lengths are the file's own numbers and ``meta["position_units"]`` is
+    "file" instead of "mm".
     """
 
     path: Path
@@ -109,6 +114,20 @@ def _cell_counts(lines: list[str]) -> np.ndarray:
     return np.fromiter((ln.count(",") + 1 for ln in lines), dtype=np.int64, count=len(lines))
 
 
+def decode_text(raw: bytes) -> str:
+    """Text of a lab file: UTF-16 when it starts with a UTF-16 byte-order mark (a spreadsheet's
+    "Unicode text"), else UTF-8 (BOM or not), else latin-1 (old Windows exports)."""
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        try:
+            return raw.decode("utf-16")
+        except UnicodeDecodeError:
+            pass  # a truncated or damaged UTF-16 file: latin-1 below, refused as not a Motive CSV
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return raw.decode("latin-1")  # never fails; only the take name could be non-ASCII
+
+
 def read_motive(path: str | Path) -> MotiveTake:
     """Read a Motive CSV export; see MotiveTake. Bad input raises InputError with file and line."""
     path = Path(path)
@@ -116,10 +135,9 @@ def read_motive(path: str | Path) -> MotiveTake:
         raw = path.read_bytes()
     except OSError as e:
         raise InputError(path, f"cannot read Motive CSV: {e.strerror or e}") from None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")  # old Windows exports; only the take name could be non-ASCII
+    text = decode_text(raw)
+    if "\x00" in text:
+        raise InputError(path, "holds NUL bytes: not a text Motive CSV export (damaged, or UTF-16 without a byte-order mark)")
     lines = text.splitlines()  # CRLF, LF and CR alike
     if not lines:
         raise InputError(path, "empty file, not a Motive CSV export", line=1)
@@ -176,15 +194,20 @@ def read_motive(path: str | Path) -> MotiveTake:
     time_col = next((j for j, c in enumerate(prefix) if c.startswith("time") and "code" not in c), None)
     tc_col = next((j for j, c in enumerate(prefix) if "timecode" in c.replace(" ", "")), None)
 
-    rot_type = meta.get("rotation_type") or "Quaternion"
+    rot_type = meta.get("rotation_type") or _rotation_type_from_columns(type_row, kind_row, colnames, data_cols, cell)
+    meta["rotation_type_assumed"] = not meta.get("rotation_type")
+    meta["rotation_type"] = rot_type
     euler = rot_type.upper() in EULER_ORDERS
     if not euler and rot_type.lower() != "quaternion":
         raise InputError(path, f"unknown Rotation Type {rot_type!r} (expected Quaternion or XYZ, ZYX, ...)", line=1)
-    units = meta.get("length_units") or "Meters"  # exports before Length Units existed were metres
+    # Without a Length Units row the unit is unknown (older exports and re-saved files lack it):
+    # keep the file's numbers and let the caller decide (tipsense.io.units), never assume one.
+    units = meta.get("length_units") or None
     meta["length_units"] = units
-    if units.lower() not in UNIT_TO_MM:
+    if units is not None and units.lower() not in UNIT_TO_MM:
         raise InputError(path, f"unknown Length Units {units!r} (expected Meters, Centimeters or Millimeters)", line=1)
-    scale = UNIT_TO_MM[units.lower()]
+    scale = 1.0 if units is None else UNIT_TO_MM[units.lower()]
+    meta["position_units"] = "file" if units is None else "mm"
 
     # The data block: drop all-empty trailing rows (spreadsheets leave them), then check widths.
     data_lines = lines[header_at + 1 :]
@@ -310,7 +333,7 @@ def read_motive(path: str | Path) -> MotiveTake:
         out = pd.DataFrame(table)
         order = [c for c in ("frame", "t", "t_file", "x", "y", "z", "qx", "qy", "qz", "qw") if c in out]
         out = out[order + [c for c in out.columns if c not in order]]
-        _check_values(path, out, name, line0, cols, kind_row, colnames)
+        _check_values(path, out, name, line0, unit="mm" if units is not None else None)
         bucket = _KIND.get(kind.lower())
         if bucket is None:
             take.other.setdefault(kind, {})[name] = out
@@ -318,11 +341,38 @@ def read_motive(path: str | Path) -> MotiveTake:
             getattr(take, bucket)[name] = out
 
     meta["frames"] = len(frames)
+    meta["first_data_line"] = line0
     meta["first_frame"] = int(frame_int[0])
     meta["duration_s"] = float((frames[-1] - frames[0]) / rate) if len(frames) > 1 else 0.0
     meta["has_timecode"] = tc_col is not None
     meta["parents"] = {cell(name_row, j): cell(labelled["Parent"], j) for j in data_cols if cell(labelled.get("Parent", []), j)} if "Parent" in labelled else {}
     return take
+
+
+def _rotation_type_from_columns(type_row, kind_row, colnames, data_cols, cell) -> str:
+    """Rotation Type for an export whose metadata row lacks it (Motive 1.22 and older): Euler
+    angles when the rotation columns are X, Y, Z only, else quaternions. Motive's Euler export
+    names no order then; XYZ is its first and default order (meta["rotation_type_assumed"])."""
+    axes = {cell(colnames, j).upper() for j in data_cols if cell(kind_row, j).lower() == "rotation"}
+    return "XYZ" if axes and "W" not in axes else "Quaternion"
+
+
+def apply_length_units(take: MotiveTake, units: str) -> None:
+    """Scale a unit-less take's lengths ("mm", "cm" or "m": what the caller knows the file's
+    numbers are) to mm in place, and check them as a take with a units row is checked."""
+    from .units import TO_MM, UNIT_NAMES
+
+    if take.meta.get("position_units") != "file":
+        raise ValueError("apply_length_units: this take's lengths are already in mm")
+    k = TO_MM[units]
+    for bucket in (take.rigid_bodies, take.rigid_body_markers, take.markers, *take.other.values()):
+        for name, df in bucket.items():
+            for col in ("x", "y", "z", "mean_marker_error"):
+                if col in df:
+                    df[col] = df[col] * k
+            _check_values(take.path, df, name, take.meta.get("first_data_line", 1), unit="mm", given=UNIT_NAMES[units])
+    take.meta["position_units"] = "mm"
+    take.meta["length_units_applied"] = UNIT_NAMES[units]
 
 
 def _colname(name_row, colnames, kind_row, j) -> str:
@@ -338,6 +388,9 @@ def _quaternion(path, rot: dict, euler: bool, rot_type: str, cols, line0) -> dic
     n = len(next(iter(rot.values())))
     if euler:
         order = rot_type.upper()
+        missing = [a for a in order if a.lower() not in rot]
+        if missing:
+            raise InputError(path, f"Rotation Type is {order} but the rotation has no {', '.join(missing)} column", line=line0 - 1, column=cols[0] + 1)
         angles = np.stack([rot.get(a.lower(), np.full(n, np.nan)) for a in order], axis=1)
         q = np.full((n, 4), np.nan)
         ok = ~np.isnan(angles).any(axis=1)
@@ -345,17 +398,25 @@ def _quaternion(path, rot: dict, euler: bool, rot_type: str, cols, line0) -> dic
             # Motive's Euler angles: degrees, rotating (intrinsic) axes in the named order.
             q[ok] = Rotation.from_euler(order, angles[ok], degrees=True).as_quat()
     else:
-        q = np.stack([rot.get(a, np.full(n, np.nan)) for a in "xyzw"], axis=1)
+        missing = [a.upper() for a in "xyzw" if a not in rot]
+        if missing:
+            raise InputError(path, f"Rotation Type is Quaternion but the rotation has no {', '.join(missing)} column", line=line0 - 1, column=cols[0] + 1)
+        q = np.stack([rot[a] for a in "xyzw"], axis=1)
     return {"qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]}
 
 
-def _check_values(path, df: pd.DataFrame, name: str, line0: int, cols, kind_row, colnames) -> None:
+def _check_values(path, df: pd.DataFrame, name: str, line0: int, *, unit: str | None, given: str | None = None) -> None:
+    """Refuse positions no lab can hold and rotations that are not rotations. ``unit`` None: the
+    file's own numbers, judged as if mm (the smallest unit Motive writes, so the check cannot
+    fire on a sane take whatever its unit is); ``given``: the unit the user named, for the message."""
     pos = df[[c for c in ("x", "y", "z") if c in df]].to_numpy()
     if pos.size:
         big = np.abs(pos) > MAX_ABS_POSITION_MM
         if big.any():
             i, k = (int(v) for v in np.argwhere(big)[0])
-            raise InputError(path, f"{name}: position {'xyz'[k]} = {pos[i, k]:.1f} mm is absurd (beyond 100 m)", line=line0 + i)
+            what = f"{pos[i, k]:.1f} mm" if unit else f"{pos[i, k]:.1f} (no Length Units; even as mm)"
+            also = f" with the units given as {given}" if given else ""
+            raise InputError(path, f"{name}: position {'xyz'[k]} = {what} is absurd (beyond 100 m){also}", line=line0 + i)
     if "qw" in df:
         q = df[["qx", "qy", "qz", "qw"]].to_numpy()
         norm = np.linalg.norm(q, axis=1)
