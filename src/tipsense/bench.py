@@ -107,14 +107,21 @@ class _Clip:
         self.it = self.container.decode(stream)
 
     def next(self) -> tuple[np.ndarray, float]:
+        import av
+
+        from .errors import InputError
+
         t0 = time.perf_counter()
         try:
-            frame = next(self.it)
-        except StopIteration:
-            self.container.close()
-            self._open()
-            t0 = time.perf_counter()  # reopening the file is not decode cost
-            frame = next(self.it)
+            try:
+                frame = next(self.it)
+            except StopIteration:
+                self.container.close()
+                self._open()
+                t0 = time.perf_counter()  # reopening the file is not decode cost
+                frame = next(self.it)
+        except av.error.FFmpegError as e:  # damage past the first frame (which _check_clip decoded)
+            raise InputError(self.path, f"decoding failed: {getattr(e, 'strerror', None) or e}") from None
         image = frame.to_ndarray(format="rgb24")
         return image, (time.perf_counter() - t0) * 1e3
 
@@ -122,16 +129,28 @@ class _Clip:
         self.container.close()
 
 
+def _check_clip(clip: Path) -> dict[str, Any]:
+    """Size and codec of ``clip``, after decoding it once through: an empty, truncated or damaged
+    file is an InputError naming it (from the video reader), before any model is built, rather
+    than a benchmark that silently loops over the part that decodes."""
+    from .io.video import open_video
+
+    with open_video(clip) as v:
+        info = {"width": v.width, "height": v.height, "codec": v.codec}
+        v.timestamps()
+    return info
+
+
 def _random_model(name: str, folder: Path, clip: Path) -> Path:
     """A model folder with fixed-seed random weights and the clip's own normalisation statistics."""
-    import av
     import torch
 
+    from .io.video import open_video
     from .models import build_model, save_model
     from .preprocess import resize_frame, to_unit_float
 
-    with av.open(str(clip)) as c:
-        imgs = [resize_frame(f.to_ndarray(format="rgb24"), (224, 224)) for _, f in zip(range(30), c.decode(video=0))]
+    with open_video(clip) as v:
+        imgs = [resize_frame(img, (224, 224)) for _, (_, _, img) in zip(range(30), v.frames())]
     x = to_unit_float(np.stack(imgs))
     torch.manual_seed(0)
     model = build_model(name)
@@ -241,11 +260,7 @@ def run_bench(
             clip = Path(clip)
             if not clip.is_file():
                 raise InputError(clip, "no such video file to benchmark decoding on")
-        import av
-
-        with av.open(str(clip)) as c:
-            st = c.streams.video[0]
-            clip_info = {"kind": clip_kind, "width": st.width, "height": st.height, "codec": st.codec_context.name}
+        clip_info = {"kind": clip_kind, **_check_clip(clip)}
         paths = {}
         for m in models:
             if m.lower() in MODELS and not Path(m).exists():

@@ -55,6 +55,22 @@ class OutputExistsError(TipsenseError):
         super().__init__(f"{self.path}: already exists; choose another --out or remove it first")
 
 
+class OutputError(TipsenseError):
+    """The output cannot be written there (a file in the way, disk full, permission denied)."""
+
+    def __init__(self, path: str | Path, message: str):
+        self.path = Path(path)
+        self.message = message
+        super().__init__(f"{self.path}: {message}")
+
+
+class Interrupted(BaseException):
+    """SIGTERM arrived: unwinds like Ctrl-C's KeyboardInterrupt, so every atomic output's cleanup
+    runs. A BaseException, so that no ``except Exception`` on the way swallows it."""
+
+    exit_code = 128 + 15  # what a shell reports for a process ended by SIGTERM
+
+
 def warn(message: str) -> None:
     """A problem worth knowing that does not stop the work: one ``warning: ...`` line on stderr."""
     print(f"warning: {message}", file=sys.stderr, flush=True)

@@ -63,10 +63,15 @@ class VideoReader:
                 self.pts_path = beside
         self._pts = read_pts_file(self.pts_path) if self.pts_path is not None else None
         self._threads = threads
+        if self.path.stat().st_size == 0:
+            raise InputError(self.path, "not a readable video: the file is empty (0 bytes)")
         try:
             self._container = av.open(str(self.path), format="h264" if self.raw else None)
         except (av.error.FFmpegError, OSError) as e:
-            raise InputError(self.path, f"not a readable video: {e}") from None
+            # An MP4 cut short (a recording that was interrupted, a partial copy) loses its index,
+            # which the muxer writes last: FFmpeg's "invalid data" then means truncated.
+            reason = getattr(e, "strerror", None) or str(e)
+            raise InputError(self.path, f"not a readable video ({reason}): truncated, damaged or not a video") from None
         if not self._container.streams.video:
             self._container.close()
             raise InputError(self.path, "holds no video stream")
@@ -118,7 +123,8 @@ class VideoReader:
         return self.frame_count
 
     def frames(self, fmt: str = "rgb24") -> Iterator[tuple[int, float, np.ndarray]]:
-        """Decode in order; ``fmt`` is any PyAV pixel format (rgb24 gives HxWx3 uint8)."""
+        """Decode in order; ``fmt`` is any PyAV pixel format (rgb24 gives HxWx3 uint8), or None for
+        the decoder's own ``av.VideoFrame`` (what TipNet's luma path reads without converting)."""
         import av
 
         if self._container is None:
@@ -143,7 +149,7 @@ class VideoReader:
                     t = float(frame.time)
                 else:
                     raise InputError(self.path, "frame has no timestamp", frame=i)
-                yield i, t, frame.to_ndarray(format=fmt)
+                yield i, t, (frame if fmt is None else frame.to_ndarray(format=fmt))
                 i += 1
         except av.error.FFmpegError as e:
             raise InputError(self.path, f"decoding failed: {e}", frame=i) from None
