@@ -1,6 +1,8 @@
 """Baselines on the same splits and metrics as the networks: ``mean`` (the training mean),
-``servo`` (tip position from the servo angle alone, k-nearest neighbours) and ``werner`` (Werner
-et al. 2020: hand-designed image features over a 3x3 grid into RBF support-vector regression)."""
+``servo`` (tip position from the servo angle alone, k-nearest neighbours), ``servo-history`` (the
+servo angle's recent history, no image, through gradient-boosted trees: the bar a camera must
+clear) and ``werner`` (Werner et al. 2020: hand-designed image features over a 3x3 grid into RBF
+support-vector regression)."""
 
 from __future__ import annotations
 
@@ -8,12 +10,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from . import data as D
 from .errors import InputError
 from .metrics import prediction_metrics
 
-BASELINES = ("mean", "servo", "werner")
+BASELINES = ("mean", "servo", "servo-history", "werner")
 # SVR costs O(n²) in memory and time; a few thousand frames already fix its fit.
 _WERNER_MAX_TRAIN = 3000
 
@@ -48,6 +51,110 @@ def _features(ds: D.Dataset, rows: np.ndarray, chunk: int = 256) -> np.ndarray:
     return np.concatenate([grid_features(ds.read_images(rows[i:i + chunk])) for i in range(0, len(rows), chunk)])
 
 
+# --------------------------------------------------------------------------- servo history
+# A soft finger follows its servo with dead time, a viscoelastic lag, backlash-like hysteresis and
+# slow creep, so the angle now says little about the bend now. The features describe the angle's
+# causal past within one take: its value at lags out to 2 s, its recent changes, a
+# Prandtl-Ishlinskii basis (play operators of several widths: where the angle stands since its
+# last reversal) and exponential averages of those at lag- and creep-like time constants.
+SERVO_LAGS_S = (0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
+SERVO_PLAY_WIDTHS_DEG = (4.0, 8.0, 12.0, 16.0)
+SERVO_EMA_TAUS_S = (0.15, 0.3, 0.5, 1.0)
+SERVO_CREEP_TAU_S = 20.0
+
+
+def _play(s: np.ndarray, width: float) -> np.ndarray:
+    """Backlash operator: the output follows the input only once it moves past half the width."""
+    half, out = width / 2, np.empty_like(s)
+    y = float(s[0])
+    for i, v in enumerate(s):  # sequential by nature; a few thousand samples per take
+        y = min(max(y, v - half), v + half)
+        out[i] = y
+    return out
+
+
+def _ema(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+    """Exponential average with time constant ``tau`` on an irregular time grid (exact per step)."""
+    decay = np.exp(-np.diff(t, prepend=t[0]) / tau)
+    out = np.empty_like(u)
+    y = np.array(u[0], dtype=np.float64)
+    for i in range(len(u)):
+        y = decay[i] * y + (1.0 - decay[i]) * u[i]
+        out[i] = y
+    return out
+
+
+def servo_history_features(t: np.ndarray, servo_deg: np.ndarray) -> np.ndarray:
+    """(n, F) causal features at every sample of one take's servo log (t increasing, finite).
+
+    Row i depends only on samples at or before t[i]; before the first sample the angle is taken
+    as constant (the finger at rest when the log starts).
+    """
+    t = np.asarray(t, np.float64)
+    s = np.asarray(servo_deg, np.float64)
+    lagged = np.stack([np.interp(t - lag, t, s) for lag in SERVO_LAGS_S], axis=1)
+    plays = np.stack([_play(s, w) for w in SERVO_PLAY_WIDTHS_DEG], axis=1)
+    smoothed = np.concatenate([_ema(t, np.column_stack([s, plays]), tau) for tau in SERVO_EMA_TAUS_S], axis=1)
+    creep = _ema(t, s, SERVO_CREEP_TAU_S)
+    changes = s[:, None] - lagged[:, :3]  # velocity-like: how far the angle moved in 0.1-0.35 s
+    return np.column_stack([s, lagged, changes, plays, smoothed, creep])
+
+
+def _servo_logs(ds: D.Dataset) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per trajectory, the (t, servo_deg) samples of every frame of the dataset's camera, valid or
+    not (the servo log goes on through a flash or a mocap gap), in time order."""
+    pq = ds.path / "frames.parquet"
+    if "servo_deg" not in ds.frames:
+        raise InputError(pq, "the servo baselines need a servo_deg column (the sessions had no servo log)", column="servo_deg")
+    f = pd.read_parquet(pq, columns=["trajectory", "camera", "t", "servo_deg"])
+    f = f[(f["camera"] == ds.camera) & np.isfinite(f["servo_deg"].to_numpy(float))]
+    logs = {}
+    for tid, g in f.groupby(f["trajectory"].astype(str), sort=False):
+        g = g.sort_values("t", kind="stable")
+        logs[tid] = (g["t"].to_numpy(np.float64), g["servo_deg"].to_numpy(np.float64))
+    return logs
+
+
+def servo_history_matrix(ds: D.Dataset, rows: np.ndarray) -> np.ndarray:
+    """Features of ``rows`` of ``ds.frames``, each computed from its own take's servo log."""
+    rows = np.asarray(rows)
+    logs = _servo_logs(ds)
+    frames = ds.frames.iloc[rows]
+    out = None
+    for tid, idx in frames.groupby("trajectory", sort=False).indices.items():
+        if tid not in logs:
+            raise InputError(ds.path / "frames.parquet", f"trajectory {tid} has no finite servo_deg", column="servo_deg")
+        t_log, s_log = logs[tid]
+        feats = servo_history_features(t_log, s_log)
+        # Frame times are samples of the log itself, so this is a lookup (clamped at the log's ends).
+        tq = frames["t"].to_numpy(np.float64)[idx]
+        f = np.column_stack([np.interp(tq, t_log, feats[:, k]) for k in range(feats.shape[1])])
+        if out is None:
+            out = np.empty((len(rows), feats.shape[1]))
+        out[idx] = f
+    return out
+
+
+def _fit_predict_servo_history(ds: D.Dataset, train_rows: np.ndarray, test_rows: np.ndarray, seed: int) -> np.ndarray:
+    from sklearn.ensemble import HistGradientBoostingRegressor
+    from threadpoolctl import threadpool_limits
+
+    xf, xt = servo_history_matrix(ds, train_rows), servo_history_matrix(ds, test_rows)
+    y = ds.targets(train_rows).astype(np.float64)
+    out = np.empty((len(test_rows), 3))
+    # A tree step on a few thousand rows is too small to share: on a busy 2-core machine OpenMP
+    # threads made one fit 13 s instead of 0.5 s.
+    with threadpool_limits(1):
+        for k in range(3):  # one regressor per axis
+            reg = HistGradientBoostingRegressor(**SERVO_HISTORY_TREES, random_state=seed)
+            out[:, k] = reg.fit(xf, y[:, k]).predict(xt)
+    return out
+
+
+SERVO_HISTORY_TREES = dict(max_iter=300, learning_rate=0.05, max_leaf_nodes=15, min_samples_leaf=40,
+                           l2_regularization=1.0, early_stopping=False)
+
+
 def fit_predict(method: str, ds: D.Dataset, train_rows: np.ndarray, test_rows: np.ndarray, *, seed: int = 0) -> np.ndarray:
     """Fit a baseline on the training rows; return (n_test, 3) predictions in mm."""
     y = ds.targets(train_rows).astype(np.float64)
@@ -63,6 +170,8 @@ def fit_predict(method: str, ds: D.Dataset, train_rows: np.ndarray, test_rows: n
         knn = KNeighborsRegressor(n_neighbors=min(15, int(ok.sum()))).fit(s[train_rows][ok, None], y[ok])
         st = np.nan_to_num(s[test_rows], nan=float(np.nanmean(s[train_rows])))
         return knn.predict(st[:, None])
+    if method == "servo-history":
+        return _fit_predict_servo_history(ds, train_rows, test_rows, seed)
     if method == "werner":
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
@@ -96,6 +205,7 @@ def evaluate_baseline(method: str, dataset: str | Path, *, split: str | dict = "
         if len(rows) == 0:
             raise InputError(ds.path, f"the split's {name} part has no frames in this dataset (is the split from another dataset?)")
     p = fit_predict(method, ds, tr, te, seed=seed)
-    df = ds.frames.iloc[te][["trajectory", "x", "y", "z"]].reset_index(drop=True)
+    keep = ["trajectory", "x", "y", "z"] + (["condition"] if "condition" in ds.frames else [])
+    df = ds.frames.iloc[te][keep].reset_index(drop=True)
     df[["px", "py", "pz"]] = p
     return {"baseline": method, "split_kind": split_obj["kind"], **prediction_metrics(df, split=part)}

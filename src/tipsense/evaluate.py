@@ -41,7 +41,7 @@ def predict_dataset(run: str | Path, data: str | Path | None = None, *, split: s
     """Predict every frame of one part of the run's split (or ``all`` frames of ``data``).
 
     Columns: trajectory, camera, frame_index, t, x, y, z (truth, mm), px, py, pz (predicted, mm),
-    bend_deg.
+    bend_deg, and condition when the dataset records one.
     """
     run = Path(run)
     if split not in PARTS:
@@ -79,6 +79,8 @@ def predict_dataset(run: str | Path, data: str | Path | None = None, *, split: s
     df = f[["trajectory", "camera", "frame_index", "t", "x", "y", "z"]].reset_index(drop=True)
     df[["px", "py", "pz"]] = p.astype(np.float64)
     df["bend_deg"] = bend_deg(f)
+    if "condition" in f:  # prediction_metrics then adds by_condition
+        df["condition"] = f["condition"].to_numpy()
     return df
 
 

@@ -1,5 +1,6 @@
 """``report.md`` and ``plots/`` for an evaluated run: the error table per test trajectory and
-overall, predicted against true x, y, z over time, the error histogram and error against bend."""
+overall (and per recording condition when the data names them), predicted against true x, y, z
+over time, the error histogram and error against bend."""
 
 from __future__ import annotations
 
@@ -25,6 +26,16 @@ def metrics_table(result: dict[str, Any]) -> str:
     lines = [head] + [_row(t, m) for t, m in result.get("per_trajectory", {}).items()]
     lines.append(_row("**all**", result))
     return "\n".join(lines)
+
+
+def condition_table(result: dict[str, Any]) -> str:
+    """The error table per recording condition (free, contact, ...); empty without ``by_condition``."""
+    by_condition = result.get("by_condition")
+    if not by_condition:
+        return ""
+    head = ("| condition | frames | MSE x mm² | MSE y mm² | MSE z mm² | RMSE x mm | RMSE y mm | RMSE z mm "
+            "| eucl. mean mm | eucl. median mm | eucl. p95 mm |\n|---|---|---|---|---|---|---|---|---|---|---|")
+    return "\n".join([head] + [_row(c, m) for c, m in by_condition.items()])
 
 
 def _plots(folder: Path, pred: pd.DataFrame) -> list[str]:
@@ -84,6 +95,10 @@ def write_report(run: str | Path, pred: pd.DataFrame, result: dict[str, Any], me
         "",
         metrics_table(result),
         "",
+    ]
+    if result.get("by_condition"):
+        text += ["## By recording condition", "", condition_table(result), ""]
+    text += [
         "## Plots",
         "",
     ]

@@ -79,7 +79,8 @@ def evaluate(
 @user_errors
 def baseline(
     dataset: Path = typer.Argument(..., help="Dataset folder written by `tipsense prepare`."),
-    method: str = typer.Option("werner", help="mean, servo (servo angle alone) or werner (3x3 grid features + RBF SVR)."),
+    method: str = typer.Option("werner", help="mean, servo (servo angle alone), servo-history (the servo angle's last 2 s "
+                               "through gradient-boosted trees, no image) or werner (3x3 grid features + RBF SVR)."),
     split: str = typer.Option("trajectory", help="Split kind, made as `train` makes it with --seed."),
     seed: int = typer.Option(0, help="Split seed."),
     camera: str = typer.Option("cam0", help="Camera whose frames to use."),
@@ -92,9 +93,11 @@ def baseline(
     if json_out:
         print_json(r)
         return
-    from ..report import metrics_table
+    from ..report import condition_table, metrics_table
 
     typer.echo(metrics_table(r))
+    if r.get("by_condition"):
+        typer.echo("\n" + condition_table(r))
 
 
 @app.command()
