@@ -122,8 +122,10 @@ def test_bad_inputs_are_clear_errors(run, clip, tmp_path):
         run_live(run, str(junk))
     with pytest.raises(InputError, match="/dev/video99"):
         run_live(run, "/dev/video99")
-    with pytest.raises(TipsenseError, match="cannot resolve"):
-        run_live(run, str(clip), out="udp://no-such-host.invalid:9999")
+    # Tests never send traffic (a DNS query included) anywhere but 127.0.0.1: an over-long label is
+    # refused before any lookup.
+    with pytest.raises(TipsenseError, match="is not a valid host name"):
+        run_live(run, str(clip), out=f"udp://{'a' * 64}.invalid:9999")
     with pytest.raises(TipsenseError, match="udp://HOST:PORT"):
         parse_udp("udp://localhost")
     assert parse_udp("udp://[::1]:5005") == ("::1", 5005)

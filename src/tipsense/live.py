@@ -6,15 +6,18 @@ Real time means never falling behind: a capture thread reads the source at its o
 one-slot buffer and the estimator always takes the newest frame; a frame overwritten before it was
 estimated is dropped and counted. ``fast=True`` (files only) instead hands over every frame as
 fast as the estimator takes them. A live camera that disconnects is reopened; the end of a file
-ends the run; Ctrl-C flushes the outputs and returns normally.
+ends the run; Ctrl-C or SIGTERM ends it between two frames, flushes the outputs and returns
+normally.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shlex
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -283,6 +286,19 @@ def parse_udp(url: str) -> tuple[str, int]:
     return host, port
 
 
+# Anything that starts like a URL ("udp:/h:p", "udp//h:p", "UDP://", "tcp://") was meant as an
+# address, not as the name of a file to create in the current folder.
+_URL_LIKE = re.compile(r"^\s*(udp[:/\\]|[a-z][a-z0-9+.-]*://)", re.IGNORECASE)
+
+
+def check_not_url_typo(out: str) -> None:
+    """TipsenseError for an --out that looks like a mistyped address rather than a file name."""
+    if out.startswith("udp://") or not _URL_LIKE.match(out):
+        return
+    raise TipsenseError(f"--out {out!r}: not a file name and not a UDP address; a UDP output is "
+                        f"written udp://HOST:PORT (lower-case, two slashes)")
+
+
 class _UdpSink:
     """One JSON datagram per frame to the one address the user named; nothing is bound or listened on
     beyond the ephemeral port the OS picks for sending."""
@@ -293,16 +309,28 @@ class _UdpSink:
             infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
         except socket.gaierror as e:
             raise TipsenseError(f"{url}: cannot resolve host {host!r}: {e.strerror}") from None
+        except UnicodeError:  # Python's IDNA codec refuses an empty or over-long label
+            raise TipsenseError(f"{url}: {host!r} is not a valid host name") from None
         family, kind, proto, _, addr = infos[0]
-        self.sock = socket.socket(family, kind, proto)
-        self.sock.connect(addr)
         self.url = url
+        self.sock = socket.socket(family, kind, proto)
+        try:
+            self.sock.connect(addr)
+        except OSError as e:
+            self.sock.close()
+            raise self._error(e) from None
+
+    def _error(self, e: OSError) -> TipsenseError:
+        hint = " (a broadcast address needs SO_BROADCAST; name one host)" if isinstance(e, PermissionError) else ""
+        return TipsenseError(f"{self.url}: cannot send there: {e.strerror or e}{hint}")
 
     def write(self, rec: dict) -> None:
         try:
             self.sock.send(json.dumps(rec).encode())
+        except PermissionError as e:  # a firewall or policy: every later datagram would fail too
+            raise self._error(e) from None
         except OSError:
-            pass  # nobody listening (ICMP refused) must not stop the robot's loop
+            pass  # nobody listening (ICMP refused) or a passing network hiccup must not stop the robot's loop
 
     def close(self, ok: bool = True) -> None:
         self.sock.close()
@@ -338,6 +366,7 @@ class _Ros2Sink:
 def make_sink(out: str):
     if out == "-":
         return _StdoutSink()
+    check_not_url_typo(out)
     if out.startswith("udp://"):
         return _UdpSink(out)
     return _FileSink(Path(out))
@@ -402,6 +431,35 @@ def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fa
         slot.close()
 
 
+@contextlib.contextmanager
+def _stop_between_frames(stop: threading.Event, requested: dict):
+    """Ctrl-C or SIGTERM during the block ends the stream between two frames: the handler only
+    sets ``stop`` (the capture thread then ends and closes the slot), so every output holds the
+    same complete records. A KeyboardInterrupt could land between two sinks' writes. A second
+    signal gets the previous handler (KeyboardInterrupt, or the CLI's SIGTERM unwinding) at once,
+    for a source that hangs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # handlers can only be set from the main thread; Ctrl-C stays a KeyboardInterrupt
+        return
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for sig, handler in old.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+    def on_signal(signum, frame) -> None:
+        requested["signal"] = signum
+        stop.set()
+        restore()
+
+    for sig in old:
+        signal.signal(sig, on_signal)
+    try:
+        yield
+    finally:
+        restore()
+
+
 def run_live(
     model,
     source,
@@ -452,30 +510,33 @@ def run_live(
         target=_capture, args=(src, slot, stop, state), kwargs={"fast": fast, "reopen_s": reopen_s}, daemon=True
     )
     frames, bad_frames, interrupted, ok = 0, 0, False, False
+    requested: dict = {}
     t_start = time.perf_counter()
     thread.start()
     try:
-        while max_frames is None or frames < max_frames:
-            fr = slot.get()
-            if fr is None:
-                break
-            try:
-                e = est.estimate(fr.image, fr.t)
-            except InputError:
-                bad_frames += 1  # a frame of the wrong shape from a misbehaving source
-                continue
-            rec = {
-                "t": fr.t,
-                "frame": fr.index,
-                "x": e.x,
-                "y": e.y,
-                "z": e.z,
-                "latency_ms": (time.perf_counter() - fr.captured) * 1e3,
-            }
-            for s in sinks:
-                s.write(rec)
-            frames += 1
-        ok = state["error"] is None
+        with _stop_between_frames(stop, requested):
+            while max_frames is None or frames < max_frames:
+                fr = slot.get()
+                if fr is None or requested:
+                    break
+                try:
+                    e = est.estimate(fr.image, fr.t)
+                except InputError:
+                    bad_frames += 1  # a frame of the wrong shape from a misbehaving source
+                    continue
+                rec = {
+                    "t": fr.t,
+                    "frame": fr.index,
+                    "x": e.x,
+                    "y": e.y,
+                    "z": e.z,
+                    "latency_ms": (time.perf_counter() - fr.captured) * 1e3,
+                }
+                for s in sinks:
+                    s.write(rec)
+                frames += 1
+        interrupted = bool(requested)
+        ok = interrupted or state["error"] is None
     except KeyboardInterrupt:
         interrupted, ok = True, True
     finally:
