@@ -21,7 +21,7 @@ from tipsense.train import train
 def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("e")
     ds = write_synthetic_dataset(d / "ds", trajectories=5, frames=30)
-    train(ds, d / "run", epochs=2, batch_size=16, progress=False, device="cpu")
+    train(ds, d / "run", model="simplecnn", epochs=2, batch_size=16, progress=False, device="cpu")
     return d / "run"
 
 

@@ -17,7 +17,7 @@ from tipsense.evaluate import predict_dataset
 from tipsense.models import load_model
 from tipsense.train import train
 
-KW = dict(epochs=4, batch_size=16, progress=False, device="cpu", patience=10)
+KW = dict(model="simplecnn", epochs=4, batch_size=16, progress=False, device="cpu", patience=10)
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,7 @@ def test_simplecnn_full_recipe_beats_baselines(tmp_path):
     ds = tmp_path / "ds"
     prepare_dataset([tmp_path / "study"], ds, size=SIZE, progress=False)
     t1 = time.perf_counter()
-    kw = dict(epochs=EPOCHS, patience=EPOCHS, progress=False, device="cpu")
+    kw = dict(model="simplecnn", epochs=EPOCHS, patience=EPOCHS, progress=False, device="cpu")
     train(ds, tmp_path / "traj", split="trajectory", jitter=0.2, normalize=True, **kw)
     train(ds, tmp_path / "frame", split="frame", jitter=0.2, normalize=True, **kw)
     t2 = time.perf_counter()

@@ -24,7 +24,7 @@ def _free_port() -> int:
 
 def test_two_process_ddp_matches_one_process(tmp_path):
     ds = write_synthetic_dataset(tmp_path / "ds", trajectories=5, frames=30)
-    opts = dict(epochs=3, batch_size=16, jitter=0.2, seed=0)
+    opts = dict(model="simplecnn", epochs=3, batch_size=16, jitter=0.2, seed=0)
     train(ds, tmp_path / "one", progress=False, device="cpu", **opts)
     cli = Path(sys.executable).with_name("tipsense")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",

@@ -13,7 +13,7 @@ import torch
 from . import data as D
 from .errors import InputError
 from .metrics import prediction_metrics
-from .models import load_model
+from .models import is_sequence, load_model
 from .train import model_inputs
 
 PARTS = ("train", "val", "test", "all")
@@ -50,6 +50,8 @@ def predict_dataset(run: str | Path, data: str | Path | None = None, *, split: s
     data = Path(data) if data is not None else Path(meta.get("dataset", {}).get("path", ""))
     if not str(data) or not data.exists():
         raise InputError(data, "dataset not found; pass --data DATASET")
+    if is_sequence(meta["architecture"]):
+        return predict_sequences(run, model, meta, data, split=split, device=device)
     ds = D.open_dataset(data, camera=meta["input"].get("camera", "cam0"))
     if ds.image_size != (meta["input"]["width"], meta["input"]["height"]):
         raise InputError(ds.path / "cache" / "images.npy",
@@ -58,10 +60,7 @@ def predict_dataset(run: str | Path, data: str | Path | None = None, *, split: s
     if split == "all":
         rows = np.arange(len(ds.frames))
     else:
-        trained_on = meta.get("dataset", {}).get("fingerprint")
-        if trained_on is not None and trained_on != ds.fingerprint:
-            raise InputError(ds.path / "meta" / "info.json", "not the dataset this run was split on "
-                             "(fingerprint differs); use --split all to evaluate on all of its frames")
+        _check_fingerprint(meta, ds.path, ds.fingerprint)
         rows = D.split_rows(ds, D.read_split(run / "split.json"), split)
     if len(rows) == 0:
         raise InputError(run / "split.json", f"the {split} part has no frames in {ds.path}")
@@ -82,6 +81,61 @@ def predict_dataset(run: str | Path, data: str | Path | None = None, *, split: s
     if "condition" in f:  # prediction_metrics then adds by_condition
         df["condition"] = f["condition"].to_numpy()
     return df
+
+
+def _check_fingerprint(meta: dict, path: Path, fingerprint: str | None) -> None:
+    trained_on = meta.get("dataset", {}).get("fingerprint")
+    if trained_on is not None and trained_on != fingerprint:
+        raise InputError(path / "meta" / "info.json", "not the dataset this run was split on "
+                         "(fingerprint differs); use --split all to evaluate on all of its frames")
+
+
+def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, device: str) -> pd.DataFrame:
+    """A temporal model's predictions: every take run from its first frame with the state carried
+    forward (as live), reported on the valid frames of the asked part. Adds the orientation
+    columns qx..qw (truth) and pqx..pqw (predicted) when the model estimates it."""
+    from scipy.spatial.transform import Rotation
+
+    from . import sequences as S
+    from .train_seq import predict_take
+
+    seq = S.open_sequences(data, meta["input"].get("cameras", [meta["input"].get("camera", "cam0")]))
+    if seq.luma_size != (meta["input"]["width"], meta["input"]["height"]):
+        raise InputError(seq.path / "cache" / "luma.npy",
+                         f"frames are {seq.luma_size[0]}x{seq.luma_size[1]}, the model wants "
+                         f"{meta['input']['width']}x{meta['input']['height']}")
+    if model.use_servo and not seq.has_servo:
+        raise InputError(seq.path / "frames.parquet", "the model uses the servo angle but the dataset has no servo_deg")
+    split_obj = None
+    if split != "all":
+        _check_fingerprint(meta, seq.path, seq.fingerprint)
+        split_obj = D.read_split(run / "split.json")
+    dev = torch.device(device)
+    model.to(dev)
+    parts = []
+    for tid in seq.trajectories:
+        tk = seq.takes[tid]
+        sel = tk.ok & (S.part_mask(tk, split_obj, split) if split_obj is not None else True)
+        if not sel.any():
+            continue
+        pos, rot = predict_take(model, seq, tk, dev)
+        df = pd.DataFrame({"trajectory": tid, "camera": seq.cameras[0], "frame_index": tk.frame_index[sel],
+                           "t": tk.t[sel], "x": tk.xyz[sel, 0], "y": tk.xyz[sel, 1], "z": tk.xyz[sel, 2]})
+        df[["px", "py", "pz"]] = pos[sel]
+        for k, c in enumerate(S.QUAT):
+            df[c] = tk.quat[sel, k].astype(np.float64)
+        if rot is not None:
+            df[[f"p{c}" for c in S.QUAT]] = Rotation.from_matrix(rot[sel]).as_quat()
+        if tk.condition:
+            df["condition"] = tk.condition
+        parts.append(df)
+    if not parts:
+        raise InputError(run / "split.json", f"the {split} part has no valid frames in {seq.path}")
+    out = pd.concat(parts, ignore_index=True)
+    if "condition" in out:
+        out["condition"] = out["condition"].fillna("")
+    out["bend_deg"] = bend_deg(out)
+    return out
 
 
 def evaluate_run(run: str | Path, data: str | Path | None = None, *, split: str = "test",

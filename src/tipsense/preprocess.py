@@ -58,3 +58,30 @@ def normalize(x: torch.Tensor, mean: list[float] | None, std: list[float] | None
     m = torch.tensor(mean, dtype=x.dtype, device=x.device).view(1, -1, 1, 1)
     s = torch.tensor(std, dtype=x.dtype, device=x.device).view(1, -1, 1, 1)
     return (x - m) / s
+
+
+# ------------------------------------------------------------------------------ TipNet's input
+# TipNet reads grey: the luma plane the camera's H.264 stream already carries, reduced by an integer
+# factor with an area filter. FFmpeg's swscale does both in one SIMD pass straight from the
+# decoder's YUV frame (about 0.04 ms for 480x360 -> 120x90 on one core, against 0.3 ms for the
+# antialiased colour resize to 224x224). A numpy frame goes through the same swscale path (RGB is
+# converted to luma there first, which costs more: hand the estimator the decoder's frames).
+LUMA_NAME = "swscale-area-gray"
+LUMA_FACTOR = 4
+
+
+def luma_size(width: int, height: int, factor: int = LUMA_FACTOR) -> tuple[int, int]:
+    """(width, height) of TipNet's input for a source of ``width`` x ``height``."""
+    return max(1, width // factor), max(1, height // factor)
+
+
+def luma_small(frame, size: tuple[int, int]) -> np.ndarray:
+    """A decoded frame (``av.VideoFrame``, uint8 HxW grey or HxWx3 RGB) -> uint8 (height, width) luma."""
+    import av
+
+    width, height = size
+    if isinstance(frame, np.ndarray):
+        if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):
+            raise InputError(None, f"a frame must be uint8 HxW (grey) or HxWx3 (RGB), got {frame.dtype} {frame.shape}")
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="gray" if frame.ndim == 2 else "rgb24")
+    return frame.reformat(width=width, height=height, format="gray", interpolation="AREA").to_ndarray()

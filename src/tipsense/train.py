@@ -35,7 +35,7 @@ from torch import nn
 from . import data as D
 from .errors import InputError, OutputExistsError, TipsenseError
 from .fsutil import atomic_dir, atomic_file, read_json, write_text_atomic
-from .models import MODELS, build_model, save_model
+from .models import DEFAULT_MODEL, MODELS, build_model, is_sequence, save_model
 from .preprocess import RESIZE_NAME, normalize, to_unit_float
 
 METRICS_COLUMNS = ["epoch", "train_loss", "val_loss", "train_mse", "val_mse",
@@ -258,21 +258,28 @@ def train(
     dataset: str | Path,
     out: str | Path,
     *,
-    model: str = "simplecnn",
+    model: str = DEFAULT_MODEL,
     split: str = "trajectory",
     jitter: float = 0.2,
     normalize: bool = True,
     epochs: int = 30,
     seed: int = 0,
     camera: str = "cam0",
-    batch_size: int = 32,
-    lr: float = 1e-3,
+    batch_size: int | None = None,
+    lr: float | None = None,
     patience: int = 8,
     resume: bool = False,
     device: str = "auto",
     progress: bool = True,
+    cameras: list[str] | None = None,
+    servo: bool | None = None,
+    temporal: str = "gru",
+    orientation: bool = True,
 ) -> dict[str, Any]:
     """Train a model on a dataset folder into the run folder ``out``; returns a summary.
+
+    ``cameras``, ``servo`` (None: when the data has it), ``temporal`` and ``orientation`` apply
+    to the sequence models (TipNet); the seed's networks read ``camera`` alone.
 
     With ``resume=True`` the run's own config (split, model, recipe, seed) is used and training
     continues from its last checkpoint up to ``epochs`` with the given ``patience``.
@@ -280,6 +287,9 @@ def train(
     out = Path(out)
     if model.lower() not in MODELS:
         raise TipsenseError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
+    # a sequence model's batch is windows of consecutive frames, not frames
+    batch_size = batch_size or (16 if is_sequence(model) else 32)
+    lr = lr or (2e-3 if is_sequence(model) else 1e-3)
     if split not in D.SPLITS:
         raise TipsenseError(f"unknown split {split!r}; choose one of {', '.join(D.SPLITS)}")
     if epochs < 1 or batch_size < 1 or patience < 1:
@@ -303,10 +313,19 @@ def train(
     try:
         ctx = atomic_dir(out) if rank == 0 and not resume else contextlib.nullcontext(out if rank == 0 else None)
         with ctx as work:
-            summary = _fit(dataset, work, out, model=model, split=split, jitter=jitter, normalize=normalize,
-                           epochs=epochs, seed=seed, camera=camera, batch_size=batch_size, lr=lr,
-                           patience=patience, resume=resume, device=dev, progress=progress,
-                           rank=rank, world=world)
+            if is_sequence(model):
+                from . import train_seq
+
+                config = dict(model=model.lower(), split=split, jitter=float(jitter), epochs=epochs, seed=seed,
+                              cameras=list(cameras or ["cam0", "cam1"]), servo=servo, temporal=temporal,
+                              orientation=bool(orientation), batch_size=batch_size, lr=lr, patience=patience)
+                summary = train_seq.fit(dataset, work, out, config=config, resume=resume, device=dev,
+                                        progress=progress, world=world)
+            else:
+                summary = _fit(dataset, work, out, model=model, split=split, jitter=jitter, normalize=normalize,
+                               epochs=epochs, seed=seed, camera=camera, batch_size=batch_size, lr=lr,
+                               patience=patience, resume=resume, device=dev, progress=progress,
+                               rank=rank, world=world)
             if world > 1:
                 dist.barrier()
     finally:

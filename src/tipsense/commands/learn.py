@@ -14,15 +14,19 @@ from .common import app, print_json, user_errors  # noqa: F401
 def train(
     dataset: Path = typer.Argument(..., help="Dataset folder written by `tipsense prepare`."),
     out: Path = typer.Option(..., "--out", help="Run folder to create (must not exist unless --resume)."),
-    model: str = typer.Option("simplecnn", help="Architecture: simplecnn, simplecnn5 or simplecnnmini."),
+    model: str = typer.Option("tipnet", help="Architecture: tipnet (the default: both cameras, servo angle, recent past, orientation), or the seed's simplecnn, simplecnn5, simplecnnmini."),
     split: str = typer.Option("trajectory", help="trajectory (whole trajectories 60/20/20), frame (random frames, leaky) or time (last trajectories are test)."),
     jitter: float = typer.Option(0.2, help="ColorJitter strength for brightness, contrast, saturation and hue; 0 turns it off."),
     normalize: bool = typer.Option(True, "--normalize/--no-normalize", help="Per-channel input normalisation with training-split statistics."),
     epochs: int = typer.Option(30, help="Maximum number of epochs."),
     seed: int = typer.Option(0, help="Seed for the split, initialisation, batch order and augmentation."),
-    camera: str = typer.Option("cam0", help="Which camera's frames to train on."),
-    batch_size: int = typer.Option(32, help="Global batch size (split across ranks under torchrun)."),
-    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    camera: str = typer.Option("cam0", help="Which camera's frames the seed's networks train on."),
+    cameras: str = typer.Option("cam0,cam1", help="tipnet: the cameras to fuse, primary first (cam0 alone for a one-camera rig)."),
+    servo: bool = typer.Option(None, "--servo/--no-servo", help="tipnet: use the servo angle (default: when the dataset has a servo log); --no-servo trains the vision-only variant."),
+    temporal: str = typer.Option("gru", help="tipnet: gru (the recent past, state carried frame to frame) or none (each frame alone)."),
+    orientation: bool = typer.Option(True, "--orientation/--no-orientation", help="tipnet: also estimate the tip's rotation."),
+    batch_size: int = typer.Option(None, help="Global batch size: frames for the seed's networks (default 32, split across ranks under torchrun), windows of 48 frames for tipnet (default 16)."),
+    lr: float = typer.Option(None, help="Adam learning rate (default 1e-3 for the seed's networks, 2e-3 for tipnet)."),
     patience: int = typer.Option(8, help="Stop after this many epochs without a lower validation MSE (mm²)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its checkpoint (its own config; new --epochs/--patience)."),
     device: str = typer.Option("auto", help="auto (CUDA when available), cpu, cuda or cuda:N."),
@@ -35,7 +39,9 @@ def train(
 
     s = run_train(dataset, out, model=model, split=split, jitter=jitter, normalize=normalize, epochs=epochs,
                   seed=seed, camera=camera, batch_size=batch_size, lr=lr, patience=patience, resume=resume,
-                  device=device, progress=sys.stderr.isatty())
+                  device=device, progress=sys.stderr.isatty(),
+                  cameras=[c.strip() for c in cameras.split(",") if c.strip()], servo=servo, temporal=temporal,
+                  orientation=orientation)
     import os
 
     if int(os.environ.get("RANK", 0)) != 0:

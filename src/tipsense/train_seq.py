@@ -1,0 +1,319 @@
+"""Training of the temporal models (TipNet): windows of consecutive frames from one take, run
+causally from a zero state, the loss taken after a short burn-in; validation runs every take from
+its first frame to its last with the state carried forward, exactly as the live estimator runs.
+
+The loop is the one of ``train.py`` (Adam, early stopping on the validation MSE in mm², best
+weights in ``model.safetensors``, last epoch in ``checkpoint.*`` for ``--resume``); what differs is
+what a sample is (a window of paired camera frames + servo angles) and that orientation is learned
+beside position.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from . import data as D
+from . import sequences as S
+from .errors import InputError, TipsenseError
+from .fsutil import write_text_atomic
+from .models import build_model
+from .preprocess import LUMA_NAME
+
+# Windows of 48 frames (1.6 s at 30 fps): long enough to see the servo's lag and the finger's
+# hysteresis; the first 8 frames of each only warm the state up and carry no loss, because a
+# window starts from a zero state that the live estimator only has at a take's first frame.
+WINDOW = 48
+BURN_IN = 8
+ROTATION_WEIGHT = 10.0  # matrix-element MSE (~rad²) against standardised position MSE
+_STATS_MAX_FRAMES = 4096
+
+
+def _rotation_targets(quat: np.ndarray) -> np.ndarray:
+    """(n, 4) qx, qy, qz, qw -> (n, 3, 3) rotation matrices (identity where the label has none)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.tile(np.eye(3, dtype=np.float32), (len(quat), 1, 1))
+    ok = np.isfinite(quat).all(1) & (np.linalg.norm(quat, axis=1) > 0)
+    if ok.any():
+        out[ok] = Rotation.from_quat(quat[ok]).as_matrix().astype(np.float32)
+    return out
+
+
+def statistics(seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray]) -> dict[str, Any]:
+    """Input, servo and target statistics over the training part only."""
+    idx = np.concatenate([tk.luma_index[m & tk.ok].reshape(-1) for tk, m in zip(takes, masks)])
+    if len(idx) == 0:
+        raise InputError(seq.path, "the training part has no valid frames")
+    if len(idx) > _STATS_MAX_FRAMES:
+        idx = idx[np.linspace(0, len(idx) - 1, _STATS_MAX_FRAMES).round().astype(int)]
+    px = seq.luma[np.sort(idx)].astype(np.float64) / 255.0
+    xyz = np.concatenate([tk.xyz[m & tk.ok] for tk, m in zip(takes, masks)]).astype(np.float64)
+    out = {"image_mean": float(px.mean()), "image_std": float(max(px.std(), 1e-3)),
+           "target_mean": xyz.mean(0).tolist(), "target_std": np.maximum(xyz.std(0), 1e-3).tolist(),
+           "servo_mean": 0.0, "servo_std": 1.0}
+    if seq.has_servo:
+        sv = np.concatenate([tk.servo[m & tk.ok] for tk, m in zip(takes, masks)]).astype(np.float64)
+        sv = sv[np.isfinite(sv)]
+        out["servo_mean"], out["servo_std"] = float(sv.mean()), float(max(sv.std(), 1e-3))
+    return out
+
+
+def _servo(tk: S.Take) -> np.ndarray:
+    """Servo angles with gaps held at the last known value (the controller always knows one)."""
+    sv = tk.servo.astype(np.float32).copy()
+    bad = ~np.isfinite(sv)
+    if bad.all():
+        return np.zeros_like(sv)
+    if bad.any():
+        idx = np.where(~bad, np.arange(len(sv)), 0)
+        np.maximum.accumulate(idx, out=idx)
+        first = int(np.flatnonzero(~bad)[0])
+        sv = sv[idx]
+        sv[:first] = sv[first]
+    return sv
+
+
+def make_jitter(strength: float, rng: np.random.Generator):
+    """Per-window brightness/contrast/gamma jitter of grey frames in [0, 1] (kornia), one draw per
+    window: lighting changes between takes and rigs, not from one frame to the next."""
+    if strength <= 0:
+        return None
+    import kornia.enhance as KE
+
+    def apply(x: torch.Tensor) -> torch.Tensor:  # (B, T, cams, H, W) in [0, 1]
+        b = x.shape[0]
+        draw = lambda lo, hi: torch.from_numpy(rng.uniform(lo, hi, b).astype(np.float32)).to(x.device)  # noqa: E731
+        y = x.reshape(b, -1, *x.shape[-2:])  # kornia's (B, C, H, W), one factor per window
+        y = KE.adjust_gamma(y, torch.exp(draw(-strength, strength)))
+        y = KE.adjust_contrast(y, draw(1 - strength, 1 + strength))
+        y = KE.adjust_brightness(y, draw(-strength / 2, strength / 2))
+        return y.reshape(x.shape)
+
+    return apply
+
+
+class Batcher:
+    """Turns (take, start) windows into model inputs: grey frames in [0, 1], servo, masks, targets."""
+
+    def __init__(self, seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray], device: torch.device):
+        self.seq, self.takes, self.masks, self.device = seq, takes, masks, device
+        self.rot = [_rotation_targets(tk.quat) for tk in takes]
+        self.servo = [_servo(tk) if tk.servo is not None else None for tk in takes]
+
+    def window(self, k: int, start: int, length: int):
+        tk = self.takes[k]
+        sl = slice(start, min(start + length, len(tk.t)))
+        return tk, sl
+
+    def batch(self, items: list[tuple[int, int]], length: int):
+        spans = [self.window(k, s, length) for k, s in items]
+        t_len = min(sl.stop - sl.start for _, sl in spans)
+        spans = [(tk, slice(sl.start, sl.start + t_len)) for tk, sl in spans]
+        idx = np.stack([tk.luma_index[sl] for tk, sl in spans])  # (B, T, cams)
+        x = torch.from_numpy(S.read_luma(self.seq, idx)).to(self.device).float().div_(255.0)
+        ks = [k for k, _ in items]
+        valid = torch.from_numpy(np.stack([tk.ok[sl] for tk, sl in spans])).to(self.device)
+        learn = torch.from_numpy(np.stack([(tk.ok & self.masks[k])[sl] for k, (tk, sl) in zip(ks, spans)])).to(self.device)
+        xyz = torch.from_numpy(np.nan_to_num(np.stack([tk.xyz[sl] for tk, sl in spans]))).to(self.device)
+        rot = torch.from_numpy(np.stack([self.rot[k][sl] for k, (_, sl) in zip(ks, spans)])).to(self.device)
+        servo = None
+        if self.servo[0] is not None:
+            servo = torch.from_numpy(np.stack([self.servo[k][sl] for k, (_, sl) in zip(ks, spans)])).to(self.device)
+        return x, servo, valid, learn, xyz, rot
+
+
+def _loss(model, pos, rot, xyz, rot_t, learn, tstd):
+    w = learn.float()
+    n = w.sum().clamp_min(1.0)
+    err_pos = ((pos - xyz) / tstd).pow(2)  # (B, T, 3) standardised
+    loss = (err_pos.sum(-1) * w).sum() / (n * 3)
+    if rot is not None:
+        err_rot = (rot[..., :2] - rot_t[..., :2]).pow(2).sum((-1, -2))  # the two predicted columns
+        loss = loss + ROTATION_WEIGHT * (err_rot * w).sum() / (n * 6)
+    return loss, (err_pos * w.unsqueeze(-1)).sum((0, 1)).detach(), n.detach()
+
+
+def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
+                    progress=None, task=None) -> dict[str, float]:
+    model.train()
+    rng = np.random.default_rng([seed, epoch])
+    items = S.windows(batcher.takes, batcher.masks, WINDOW, rng=rng)
+    chunks = [items[i:i + batch_size] for i in range(0, len(items), batch_size)]
+    if progress is not None:
+        progress.reset(task, total=len(chunks))
+    tstd = model.target_std
+    sse, count = torch.zeros(3), 0.0
+    for chunk in chunks:
+        x, servo, valid, learn, xyz, rot_t = batcher.batch(chunk, WINDOW)
+        if jitter is not None:
+            x = jitter(x)
+        learn = learn.clone()
+        learn[:, :BURN_IN] = False
+        pos, rot, _ = model(x, servo if model.use_servo else None, valid)
+        loss, sse_b, n_b = _loss(model, pos, rot, xyz, rot_t, learn, tstd)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        sse += sse_b.cpu()
+        count += float(n_b)
+        if progress is not None:
+            progress.advance(task)
+    per_axis = (sse / max(count, 1.0)).double().numpy()
+    return {"train_loss": float(per_axis.mean()),
+            "train_mse": float((per_axis * tstd.detach().cpu().double().numpy() ** 2).mean())}
+
+
+@torch.no_grad()
+def predict_take(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *, chunk: int = 256):
+    """Every frame of one take, causally, the state carried from the first frame to the last."""
+    model.eval()
+    servo = _servo(tk) if (model.use_servo and tk.servo is not None) else None
+    h = model.initial_state(1, device)
+    pos, rot = [], []
+    for a in range(0, len(tk.t), chunk):
+        sl = slice(a, min(a + chunk, len(tk.t)))
+        x = torch.from_numpy(S.read_luma(seq, tk.luma_index[sl][None])).to(device).float().div_(255.0)
+        sv = None if servo is None else torch.from_numpy(servo[sl][None]).to(device)
+        valid = torch.from_numpy(tk.ok[sl][None]).to(device)
+        p, r, h = model(x, sv, valid, h)
+        pos.append(p[0].cpu().numpy())
+        if r is not None:
+            rot.append(r[0].cpu().numpy())
+    return np.concatenate(pos).astype(np.float64), (np.concatenate(rot).astype(np.float64) if rot else None)
+
+
+def evaluate(model, seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray], device) -> dict[str, float]:
+    """Validation figures (the columns of metrics.csv) over the masked, valid frames."""
+    sse, n = np.zeros(3), 0
+    for tk, m in zip(takes, masks):
+        sel = m & tk.ok
+        if not sel.any():
+            continue
+        pos, _ = predict_take(model, seq, tk, device)
+        sse += np.square(pos[sel] - tk.xyz[sel]).sum(0)
+        n += int(sel.sum())
+    mm2 = sse / max(n, 1)
+    tstd = model.target_std.detach().cpu().double().numpy()
+    return {"val_loss": float((mm2 / tstd**2).mean()), "val_mse": float(mm2.mean()),
+            **{f"val_rmse_{a}": float(np.sqrt(v)) for a, v in zip("xyz", mm2)}}
+
+
+def arch_options(cameras: list[str], servo: bool, temporal: str, orientation: bool) -> dict[str, Any]:
+    return {"cameras": len(cameras), "servo": bool(servo), "temporal": temporal, "orientation": bool(orientation)}
+
+
+def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume: bool, device: torch.device,
+        progress: bool, world: int) -> dict[str, Any]:
+    """Train a sequence model into ``work`` (the run folder being written); returns the summary."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from .train import _load_checkpoint, _read_metrics, _save_checkpoint, _save_model_atomic, _write_metrics
+
+    if world > 1:
+        raise TipsenseError(f"{config['model']} trains in one process (its windows are not sharded over ranks "
+                            "yet); run `tipsense train` without torchrun")
+    if resume:
+        model_state, opt_state, state = _load_checkpoint(out)
+        config = {**state["config"], "epochs": config["epochs"], "patience": config["patience"]}
+    seq = S.open_sequences(dataset, config["cameras"])
+    ds = D.open_dataset(dataset, camera=config["cameras"][0])  # the same split machinery as every model
+    if config["servo"] is None:  # default: use the servo angle when the data has it
+        config["servo"] = seq.has_servo
+    if config["servo"] and not seq.has_servo:
+        raise InputError(seq.path / "frames.parquet", "the dataset has no servo_deg column (no servo log); "
+                                                      "train the vision-only variant with --no-servo")
+    if resume:
+        if state["dataset"]["fingerprint"] != seq.fingerprint:
+            raise InputError(seq.path / "meta" / "info.json", "fingerprint differs from the dataset this run was trained on")
+        split_obj = D.read_split(out / "split.json")
+        history = [h for h in _read_metrics(out) if h["epoch"] <= state["epoch"]]
+    else:
+        split_obj = D.make_split(ds, config["split"], seed=config["seed"])
+        history, state = [], {"epoch": 0, "best_val_mse": None, "best_epoch": None, "bad_epochs": 0}
+        write_text_atomic(work / "split.json", json.dumps(split_obj, indent=2) + "\n")
+    takes = [seq.takes[t] for t in seq.trajectories]
+    masks = {p: [S.part_mask(tk, split_obj, p) for tk in takes] for p in ("train", "val", "test")}
+    counts = {p: int(sum((m & tk.ok).sum() for m, tk in zip(ms, takes))) for p, ms in masks.items()}
+    if counts["train"] == 0 or counts["val"] == 0:
+        raise InputError(seq.path, f"the {config['split']} split left no training or validation frames")
+
+    torch.manual_seed(config["seed"])
+    arch = arch_options(config["cameras"], config["servo"], config["temporal"], config["orientation"])
+    net = build_model(config["model"], outputs=3, input_size=seq.luma_size, **arch)
+    stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"])
+    net.set_statistics(**stats)
+    if resume:
+        net.load_state_dict(model_state)
+    net.to(device)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config["lr"])
+    if resume:
+        optimizer.load_state_dict(opt_state)
+    jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
+    batcher = Batcher(seq, takes, masks["train"], device)
+    meta = {
+        "architecture": config["model"],
+        "arch": arch,
+        "input": {"width": seq.luma_size[0], "height": seq.luma_size[1], "camera": config["cameras"][0],
+                  "cameras": list(config["cameras"]), "format": "gray", "resize": LUMA_NAME,
+                  "factor": seq.info.get("luma_size", {}).get("factor")},
+        "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},
+        "servo": {"used": bool(config["servo"]), "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
+        "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": stats["target_mean"], "std": stats["target_std"],
+                    "orientation": "rotation matrix from 6D (Gram-Schmidt)" if config["orientation"] else None},
+        "state": {"size": net.hidden, "temporal": config["temporal"]},
+        "config": config,
+        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "dataset": {"path": str(Path(dataset).resolve()), "fingerprint": seq.fingerprint},
+        "split": {"kind": split_obj["kind"], **counts},
+    }
+    start_epoch = state["epoch"]
+    stopped_early = state["bad_epochs"] >= config["patience"]
+    t_all = time.perf_counter()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=Console(stderr=True), disable=not progress, transient=False) as bar:
+        ep_task = bar.add_task(f"train {config['model']}", total=config["epochs"], completed=start_epoch)
+        batch_task = bar.add_task("  windows", total=None)
+        for epoch in range(start_epoch, config["epochs"]):
+            if stopped_early:
+                break
+            t0 = time.perf_counter()
+            tr = train_one_epoch(net, batcher, optimizer, batch_size=config["batch_size"], epoch=epoch,
+                                 seed=config["seed"], jitter=jitter, progress=bar, task=batch_task)
+            va = evaluate(net, seq, takes, masks["val"], device)
+            rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
+            history.append(rec)
+            improved = state["best_val_mse"] is None or va["val_mse"] < state["best_val_mse"]
+            if improved:
+                state.update(best_val_mse=va["val_mse"], best_epoch=epoch + 1, bad_epochs=0)
+            else:
+                state["bad_epochs"] += 1
+            state["epoch"] = epoch + 1
+            stopped_early = state["bad_epochs"] >= config["patience"]
+            meta["training"] = {"epochs_run": epoch + 1, "best_epoch": state["best_epoch"],
+                                "best_val_mse_mm2": state["best_val_mse"], "stopped_early": stopped_early,
+                                "world_size": 1, "device": device.type}
+            if improved:
+                _save_model_atomic(work, net, meta)
+            else:
+                old = json.loads((work / "model.json").read_text())
+                old["training"] = meta["training"]
+                write_text_atomic(work / "model.json", json.dumps(old, indent=2) + "\n")
+            _write_metrics(work, history)
+            _save_checkpoint(work, net, optimizer, {**state, "config": config, "statistics": stats,
+                                                    "normalization": meta["normalization"], "targets": meta["targets"],
+                                                    "dataset": meta["dataset"]})
+            bar.update(ep_task, completed=epoch + 1,
+                       description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
+                                   f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")
+    return {"run": str(out), "epochs_run": state["epoch"], "best_epoch": state["best_epoch"],
+            "best_val_mse": state["best_val_mse"], "stopped_early": stopped_early,
+            "seconds": time.perf_counter() - t_all, "train_frames": counts["train"], "history": history}

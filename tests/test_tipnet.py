@@ -1,0 +1,80 @@
+"""TipNet and its sequences: camera pairing, causal state, invalid frames, orientation output."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+from tipsense.models import build_model, rotation_from_6d
+from tipsense.sequences import _pair
+
+
+def _net(**kw):
+    torch.manual_seed(0)
+    net = build_model("tipnet", input_size=(40, 30), **kw).eval()
+    net.set_statistics(image_mean=0.3, image_std=0.2, target_mean=[10.0, 0.0, 90.0], target_std=[15.0, 0.5, 8.0],
+                       servo_mean=60.0, servo_std=40.0)
+    return net
+
+
+def test_cameras_pair_within_half_a_frame_only():
+    t0 = np.arange(10) / 30.0
+    t1 = t0 + 0.011  # cam1 exposes 11 ms later: nearest is the same frame, within 16.7 ms
+    j, ok = _pair(t0, t1, 0.5 / 30)
+    assert j.tolist() == list(range(10)) and ok.all()
+    t1_gap = np.delete(t1, [4, 5])  # cam1 lost two frames: frames 4 and 5 have no partner in time
+    j, ok = _pair(t0, t1_gap, 0.5 / 30)
+    assert ok.tolist() == [True] * 4 + [False, False] + [True] * 4
+    assert (np.abs(t1_gap[j[ok]] - t0[ok]) <= 0.5 / 30).all()
+
+
+def test_window_forward_equals_frame_by_frame_steps():
+    """Training runs windows; the live estimator runs one step at a time with explicit state."""
+    net = _net()
+    rng = np.random.default_rng(0)
+    frames = torch.from_numpy(rng.integers(0, 255, (1, 6, 2, 30, 40), dtype=np.uint8))
+    servo = torch.tensor([[0.0, 10, 20, 30, 40, 50]])
+    with torch.no_grad():
+        pos_w, rot_w, h_w = net(frames.float() / 255.0, servo)
+        h = net.initial_state()
+        for k in range(6):
+            pos, rot, h = net.step(frames[:, k], servo[:, k:k + 1], h, torch.ones(1))
+            torch.testing.assert_close(pos, pos_w[:, k], rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(rot, rot_w[:, k], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(h, h_w)
+
+
+def test_invalid_frame_leaves_the_state_alone_and_the_past_matters():
+    net = _net()
+    rng = np.random.default_rng(1)
+    x = torch.from_numpy(rng.random((1, 4, 2, 30, 40), dtype=np.float32))
+    servo = torch.tensor([[5.0, 15, 25, 35]])
+    with torch.no_grad():
+        _, _, h_all = net(x, servo, torch.tensor([[True, True, False, True]]))
+        _, _, h_skip = net(x[:, [0, 1, 3]], servo[:, [0, 1, 3]])
+        torch.testing.assert_close(h_all, h_skip)  # the invalid frame was not fed as if valid
+        p_a, _, _ = net(x[:, 1:], servo[:, 1:])
+        p_b, _, _ = net(x, servo)
+    assert not torch.allclose(p_a[:, -1], p_b[:, -1])  # a GRU model remembers the earlier frame
+
+
+def test_single_camera_no_servo_no_temporal_variants_run():
+    for kw in ({"cameras": 1}, {"servo": False}, {"temporal": "none"}, {"orientation": False}, {"pool": 2}):
+        net = _net(**kw)
+        cams = net.cameras
+        with torch.no_grad():
+            pos, rot, h = net.step(torch.zeros(1, cams, 30, 40, dtype=torch.uint8),
+                                   torch.zeros(1, 1) if net.use_servo else None, net.initial_state(), torch.ones(1))
+        assert pos.shape == (1, 3) and rot.shape == (1, 3, 3) and torch.isfinite(pos).all(), kw
+
+
+def test_rotation_from_6d_is_a_rotation_and_recovers_a_known_one():
+    r = Rotation.from_euler("xyz", [10, -35, 60], degrees=True).as_matrix().astype(np.float32)
+    six = torch.from_numpy(np.concatenate([r[:, 0] * 3.0, r[:, 1] + 0.2 * r[:, 0]]))  # scaled, skewed columns
+    m = rotation_from_6d(six[None])[0].numpy()
+    np.testing.assert_allclose(m, r, atol=1e-5)
+    rand = rotation_from_6d(torch.randn(50, 6))
+    eye = torch.eye(3).expand(50, 3, 3)
+    torch.testing.assert_close(rand @ rand.transpose(1, 2), eye, atol=1e-5, rtol=0)
+    assert torch.allclose(torch.linalg.det(rand), torch.ones(50), atol=1e-5)
