@@ -9,13 +9,14 @@ read of the memmap per batch is far faster than the model (see benchmarks/train_
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from .errors import InputError
+from .errors import InputError, warn
 from .fsutil import read_json
 
 DATASET_SCHEMA = "tipsense.dataset/1"
@@ -129,6 +130,29 @@ def _three_way(n: int) -> tuple[int, int, int]:
     return n - n_val - n_test, n_val, n_test
 
 
+def _start_time(raw) -> datetime | None:
+    try:
+        return datetime.fromisoformat(raw) if isinstance(raw, str) else None
+    except ValueError:
+        return None
+
+
+def recording_order(ds: Dataset) -> tuple[list[str], dict[str, str]]:
+    """Trajectory ids oldest first, by the start time ``prepare`` recorded for each session
+    (session.json "recorded", else Motive's Capture Start Time), and how that order was found.
+    Without a usable time for every trajectory: the dataset's own (id) order, with a note why."""
+    trajs = ds.trajectories
+    sessions = ds.info.get("sessions") or {}
+    raw = {str(s.get("trajectory", sid)): s.get("start_time") for sid, s in sessions.items() if isinstance(s, dict)}
+    times = {t: _start_time(raw.get(t)) for t in trajs}
+    missing = [t for t in trajs if times[t] is None]
+    if missing:
+        return trajs, {"by": "id", "note": f"no recording time for {', '.join(missing)}, so takes are ordered by id"}
+    if len({times[t].tzinfo is None for t in trajs}) > 1:  # naive and aware times do not compare
+        return trajs, {"by": "id", "note": "recording times mix local times and time zones, so takes are ordered by id"}
+    return sorted(trajs, key=lambda t: (times[t], t)), {"by": "start_time"}
+
+
 def make_split(ds: Dataset, kind: str = "trajectory", *, seed: int = 0) -> dict[str, Any]:
     """The split.json object: trajectory ids per set (cache indices for the ``frame`` split)."""
     if kind not in SPLITS:
@@ -147,15 +171,20 @@ def make_split(ds: Dataset, kind: str = "trajectory", *, seed: int = 0) -> dict[
         if kind == "trajectory":
             perm = [trajs[i] for i in rng.permutation(len(trajs))]
         else:  # time: deployment sees the future, so test = last recorded, val just before it
-            perm = list(trajs)
+            perm, order = recording_order(ds)
+            if "note" in order:
+                warn(f"{ds.path}: time split: {order['note']}")
     n_train, n_val, _ = _three_way(len(perm))
     parts = [perm[:n_train], perm[n_train:n_train + n_val], perm[n_train + n_val:]]
     if kind == "frame":
         parts = [sorted(int(i) for i in p) for p in parts]
     elif kind == "trajectory":
         parts = [sorted(p) for p in parts]
-    return {"schema": SPLIT_SCHEMA, "kind": kind, "seed": int(seed), "camera": ds.camera,
-            "train": parts[0], "val": parts[1], "test": parts[2]}
+    split = {"schema": SPLIT_SCHEMA, "kind": kind, "seed": int(seed), "camera": ds.camera,
+             "train": parts[0], "val": parts[1], "test": parts[2]}
+    if kind == "time":
+        split["order"] = order
+    return split
 
 
 def read_split(path: str | Path) -> dict[str, Any]:

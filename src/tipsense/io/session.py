@@ -149,6 +149,42 @@ def _valid_base_pose(pose) -> bool:
             and math.hypot(*pose["q"]) > 1e-6)
 
 
+# Motive writes "Capture Start Time" as "YYYY-MM-DD hh.mm.ss.fff" plus the Windows locale's
+# AM/PM marker, which may be English, localised (Hungarian "DE."/"DU."), or absent (24-hour clock).
+_MOTIVE_START = re.compile(r"^\s*(\d{4})-(\d{1,2})-(\d{1,2})[ T](\d{1,2})[.:](\d{2})[.:](\d{2})(?:[.,](\d{1,6}))?\s*(.*?)\s*$")
+_AM = {"am", "a.m.", "de", "de.", "午前", "上午"}
+_PM = {"pm", "p.m.", "du", "du.", "午後", "下午"}
+
+
+def parse_motive_start_time(text: str | None) -> datetime | None:
+    """A Motive take's start as a naive local datetime; None when it is missing, malformed or has
+    an AM/PM marker we cannot read (guessing would reorder takes silently)."""
+    m = _MOTIVE_START.match(text or "")
+    if not m:
+        return None
+    year, month, day, hour, minute, sec = (int(g) for g in m.groups()[:6])
+    frac, marker = m.group(7) or "0", m.group(8).lower()
+    if marker in _PM and hour < 12:
+        hour += 12
+    elif marker in _AM and hour == 12:
+        hour = 0
+    elif marker and marker not in _AM | _PM:
+        return None
+    try:
+        return datetime(year, month, day, hour, minute, sec, int(frac.ljust(6, "0")))
+    except ValueError:
+        return None
+
+
+def recording_start(session: Session, motive_meta: dict) -> str | None:
+    """When the take was recorded, as an ISO 8601 string: session.json's "recorded" if given (a
+    lab's own clock), else the Motive export's Capture Start Time; None when neither tells."""
+    if session.recorded:
+        return datetime.fromisoformat(session.recorded).isoformat()
+    start = parse_motive_start_time(motive_meta.get("capture_start_time"))
+    return None if start is None else start.isoformat()
+
+
 def load_session(folder: str | Path) -> Session:
     """The resolved session; InputError for a missing folder, video or mocap file, or bad JSON."""
     folder = Path(folder)

@@ -389,6 +389,12 @@ def _write_csv(path: Path, df: pd.DataFrame) -> None:
     d.to_csv(path, index=False, float_format="%.6f", lineterminator="\n")
 
 
+def _recording_start(ls: LoadedSession) -> str | None:
+    from ..io.session import recording_start
+
+    return recording_start(ls.session, ls.take.meta)
+
+
 def prepare_dataset(
     sessions: list[Path],
     out: Path,
@@ -489,6 +495,7 @@ def prepare_dataset(
                     "cameras": {c: {"frames": int(s.t.size), "fps": s.fps, "exposure_s": s.exposure_s, "width": s.width, "height": s.height} for c, s in streams.items()},
                     "frames": {"total": int(sum(len(f) for f in frames)), "valid": int(sum(f["valid"].sum() for f in frames)), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
                     "finger": ls.session.finger,
+                    "start_time": _recording_start(ls),  # ISO 8601 or None: the time split's order
                 }
         images.flush()
         del images
