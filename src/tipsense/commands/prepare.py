@@ -17,6 +17,7 @@ def prepare(
     tip: str = typer.Option("tip", help="Motive rigid body of the fingertip (default: session.json's, else 'tip')."),
     base: str = typer.Option("base", help="Motive rigid body of the finger base (default: session.json's, else 'base')."),
     offset: float = typer.Option(None, help="Clock offset in seconds, t_host = t_mocap + offset; skips flash sync."),
+    units: str = typer.Option(None, "--units", help="Length unit of the Motive exports (mm, cm or m), for exports without a Length Units row; beats session.json's mocap.units; must agree with the file's row when it has one."),
     size: str = typer.Option("224x224", help="Image cache size WIDTHxHEIGHT (the training input size)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON line."),
     progress: bool = typer.Option(True, help="Show a progress bar."),
@@ -24,7 +25,7 @@ def prepare(
     """Turn raw sessions into a dataset: flash sync, mocap cleaning, labels, image cache."""
     from ..prepare.build import prepare_dataset
 
-    summary = prepare_dataset(sessions, out, tip=tip, base=base, offset=offset, size=parse_size(size), progress=progress)
+    summary = prepare_dataset(sessions, out, tip=tip, base=base, offset=offset, size=parse_size(size), progress=progress, units=units)
     f = summary["frames"]
     inv = ", ".join(f"{k} {v}" for k, v in f["invalid"].items())
     typer.echo(f"{out}: {f['total']} frames, {f['valid']} valid, dropped: {inv}")

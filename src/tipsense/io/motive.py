@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ..errors import InputError
+from .text import decode_text
 
 UNIT_TO_MM = {"meters": 1000.0, "centimeters": 10.0, "millimeters": 1.0}
 EULER_ORDERS = {"XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX"}
@@ -112,20 +113,6 @@ def _cell_counts(lines: list[str]) -> np.ndarray:
     if any('"' in ln for ln in lines):  # quoted fields may hold commas: let csv count them
         return np.fromiter((len(r) for r in csv.reader(lines)), dtype=np.int64, count=len(lines))
     return np.fromiter((ln.count(",") + 1 for ln in lines), dtype=np.int64, count=len(lines))
-
-
-def decode_text(raw: bytes) -> str:
-    """Text of a lab file: UTF-16 when it starts with a UTF-16 byte-order mark (a spreadsheet's
-    "Unicode text"), else UTF-8 (BOM or not), else latin-1 (old Windows exports)."""
-    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
-        try:
-            return raw.decode("utf-16")
-        except UnicodeDecodeError:
-            pass  # a truncated or damaged UTF-16 file: latin-1 below, refused as not a Motive CSV
-    try:
-        return raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        return raw.decode("latin-1")  # never fails; only the take name could be non-ASCII
 
 
 def read_motive(path: str | Path) -> MotiveTake:
@@ -328,13 +315,14 @@ def read_motive(path: str | Path) -> MotiveTake:
                 table["marker_quality"] = v
             else:
                 table[f"{what}_{axis}".strip("_").replace(" ", "_")] = v
+        bucket = _KIND.get(kind.lower())
+        _require_columns(path, kind, name, bucket, table, rot, header_at + 1, cols[0] + 1)
         if rot:
             table.update(_quaternion(path, rot, euler, rot_type, cols, line0))
         out = pd.DataFrame(table)
         order = [c for c in ("frame", "t", "t_file", "x", "y", "z", "qx", "qy", "qz", "qw") if c in out]
         out = out[order + [c for c in out.columns if c not in order]]
         _check_values(path, out, name, line0, unit="mm" if units is not None else None)
-        bucket = _KIND.get(kind.lower())
         if bucket is None:
             take.other.setdefault(kind, {})[name] = out
         else:
@@ -347,6 +335,18 @@ def read_motive(path: str | Path) -> MotiveTake:
     meta["has_timecode"] = tc_col is not None
     meta["parents"] = {cell(name_row, j): cell(labelled["Parent"], j) for j in data_cols if cell(labelled.get("Parent", []), j)} if "Parent" in labelled else {}
     return take
+
+
+def _require_columns(path, kind: str, name: str, bucket: str | None, table: dict, rot: dict, line: int, column: int) -> None:
+    """A rigid body or marker whose header lost a Position (or a rigid body its Rotation) column
+    cannot be used as one: say so here rather than fail later in whoever reads the table."""
+    if bucket is None:
+        return  # skeleton bones and other kinds: kept as they come
+    missing = [f"Position {a.upper()}" for a in "xyz" if a not in table]
+    if bucket == "rigid_bodies" and not rot:
+        missing.append("Rotation")
+    if missing:
+        raise InputError(path, f"{kind} {name!r} has no {', '.join(missing)} column (incomplete header rows?)", line=line, column=column)
 
 
 def _rotation_type_from_columns(type_row, kind_row, colnames, data_cols, cell) -> str:

@@ -15,7 +15,7 @@ TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 # (the seed's tubes are 101.6 mm long); above 400 mm it is an arm, not a finger. The range is
 # 20x wide, so a distance of 20-40 file units fits both mm and cm and is refused as ambiguous.
 FINGER_MM = (20.0, 400.0)
-UNITS_HINT = "give --units mm|cm|m (or \"mocap\": {\"units\": ...} in session.json)"
+UNITS_HINT = "give --units mm|cm|m, or set mocap.units in session.json"
 
 
 def short_name(length_units: str | None) -> str | None:

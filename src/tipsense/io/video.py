@@ -6,6 +6,7 @@ Iterating a reader yields ``(frame_index, t_host_s, rgb)`` with rgb a HxWx3 uint
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
@@ -15,13 +16,16 @@ import numpy as np
 from ..errors import InputError
 
 RAW_SUFFIXES = {".h264", ".264", ".avc"}
+_DECIMAL = re.compile(r"[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?", re.ASCII)  # a pts line: ms
 
 
 def read_pts_file(path: str | Path) -> np.ndarray:
     """Timestamps (s) from a `# timecode format v2` file: one time in milliseconds per line."""
+    from .text import decode_text
+
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        text = decode_text(path.read_bytes())  # any editor's re-save reads; bad bytes fail below
     except OSError as e:
         raise InputError(path, f"cannot read pts file: {e.strerror or e}") from None
     lines = text.splitlines()
@@ -32,10 +36,9 @@ def read_pts_file(path: str | Path) -> np.ndarray:
         s = line.strip()
         if not s or s.startswith("#"):
             continue
-        try:
-            v = float(s)
-        except ValueError:
-            raise InputError(path, f"not a timestamp in ms: {s!r}", line=n) from None
+        if not _DECIMAL.fullmatch(s):  # float() would also take "1_000", "infinity", "١٢"
+            raise InputError(path, f"not a timestamp in ms: {s!r}", line=n)
+        v = float(s)
         if not np.isfinite(v):
             raise InputError(path, f"not a finite timestamp: {s!r}", line=n)
         if out and v <= out[-1][0]:

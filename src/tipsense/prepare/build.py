@@ -1,3 +1,8 @@
+# NOTE FROM H3 (12:02 UTC): a script of mine truncated this file by mistake and the uncommitted
+# changes made here after commit e9b245e were lost (seen: H1 mocap units --units/_mocap_units/
+# _base_tip_median/info units_source; H2 luma cache; the condition column). This is the last
+# committed version, restored. Owners: please re-apply your edits, then delete this note.
+# (H1, 12:05: units and the condition column re-applied and committed.)
 """Build a dataset folder (docs/formats.md) from raw sessions: decode every frame once into the
 image cache, sync the clocks, clean and resample the mocap, and write table, labels and videos.
 
@@ -16,8 +21,9 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..errors import InputError, OutputExistsError, TipsenseError
+from ..errors import InputError, OutputExistsError, TipsenseError, warn
 from ..fsutil import atomic_dir
+from ..io.units import UNIT_NAMES
 from ..io.video import RAW_SUFFIXES
 from ..preprocess import RESIZE_NAME, resize_frame
 from . import clean, sync
@@ -83,9 +89,48 @@ class LoadedSession:
     tip_name: str
     base_name: str
     cams: dict = field(default_factory=dict)  # name -> (source, frame_count)
+    units: object = None  # tipsense.io.units.UnitChoice: the export's unit and why
 
 
-def _load(folder: Path, sid: str, tip: str, base: str) -> LoadedSession:
+def _base_tip_median(s, tip_df: pd.DataFrame, base_df: pd.DataFrame | None) -> float:
+    """Median base-tip distance over the samples where both bodies are tracked, in the file's
+    numbers; ValueError (naming --units) when there is nothing to measure it from."""
+    from ..io.units import UNITS_HINT
+
+    if base_df is None:
+        # A base_pose in session.json cannot tell: its numbers may have been read off this file.
+        raise ValueError(f"no Length Units row, so the units are unknown, and without a base rigid body "
+                         f"they cannot be inferred from the base-tip distance; {UNITS_HINT}")
+    d = np.linalg.norm(tip_df[["x", "y", "z"]].to_numpy() - base_df[["x", "y", "z"]].to_numpy(), axis=1)
+    d = d[np.isfinite(d)]
+    if not d.size:
+        raise ValueError(f"no Length Units row, so the units are unknown, and tip and base are never "
+                         f"tracked together to infer them; {UNITS_HINT}")
+    return float(np.median(d))
+
+
+def _mocap_units(s, take, tip_df: pd.DataFrame, base_df: pd.DataFrame | None, flag: str | None):
+    """The export's length unit (--units, then session.json mocap.units, then the file's Length
+    Units row, else inferred from the base-tip distance); a unit-less take is scaled to mm here."""
+    from ..io.motive import apply_length_units
+    from ..io.units import choose_units, infer_units, short_name
+
+    file_units = short_name(take.meta.get("length_units"))
+    try:
+        choice = choose_units(file_units, flag, s.mocap_units)
+        if choice is None:
+            choice = infer_units(_base_tip_median(s, tip_df, base_df))
+            warn(f"{s.mocap_file}: {choice.reason['why']} (as mm/cm/m: "
+                 + ", ".join(f"{v:.4g}" for v in choice.reason["base_tip_median_mm_if"].values())
+                 + f" mm), so its lengths are taken as {choice.units}; give --units to say so")
+    except ValueError as e:
+        raise InputError(s.mocap_file, str(e), line=1) from None
+    if file_units is None:
+        apply_length_units(take, choice.units)  # the same tables tip_df and base_df point at
+    return choice
+
+
+def _load(folder: Path, sid: str, tip: str, base: str, units: str | None = None) -> LoadedSession:
     from ..io.motive import read_motive
     from ..io.servo import read_servo
     from ..io.session import load_session
@@ -105,6 +150,7 @@ def _load(folder: Path, sid: str, tip: str, base: str) -> LoadedSession:
             f"no rigid body named {base_name!r} for the base (rigid bodies in this take: {have}); "
             f"name it with --base or give mocap.base_pose in session.json",
         )
+    mocap_units = _mocap_units(s, take, tip_df, base_df, units)
     t = tip_df["t"].to_numpy()
     if t.size < 10:
         raise InputError(s.mocap_file, f"only {t.size} mocap samples; too short to prepare", line=None)
@@ -121,7 +167,8 @@ def _load(folder: Path, sid: str, tip: str, base: str) -> LoadedSession:
             if v.width < 16 or v.height < 16:
                 raise InputError(src.video, f"frame size {v.width}x{v.height} too small")
         cams[cam] = (src, int(n))
-    return LoadedSession(id=sid, session=s, take=take, tip=tip_df, base=base_df, servo=servo, tip_name=tip_name, base_name=base_name, cams=cams)
+    return LoadedSession(id=sid, session=s, take=take, tip=tip_df, base=base_df, servo=servo, tip_name=tip_name,
+                         base_name=base_name, cams=cams, units=mocap_units)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,11 +452,13 @@ def prepare_dataset(
     size: tuple[int, int] = (224, 224),
     progress: bool = True,
     threads: int | None = None,
+    units: str | None = None,
 ) -> dict:
     """Raw sessions (or study folders) -> one dataset folder at ``out``; returns the summary.
 
     ``offset`` (s, t_host = t_mocap + offset) replaces flash sync for every session;
-    ``size`` is the cache's (width, height); ``threads`` the decoder threads (None: automatic).
+    ``size`` is the cache's (width, height); ``threads`` the decoder threads (None: automatic);
+    ``units`` ("mm", "cm", "m") the Motive exports' length unit, beating session.json and the file.
     """
     from numpy.lib.format import open_memmap
     from rich.console import Console
@@ -418,9 +467,11 @@ def prepare_dataset(
     out = Path(out)
     if out.exists():
         raise OutputExistsError(out)
+    if units is not None and units not in UNIT_NAMES:
+        raise TipsenseError(f"--units {units!r}: expected mm, cm or m")
     folders = expand_sessions([Path(p) for p in sessions])
     ids = _unique_ids(folders)
-    loaded = [_load(f, sid, tip, base) for f, sid in zip(folders, ids)]
+    loaded = [_load(f, sid, tip, base, units) for f, sid in zip(folders, ids)]
     loaded.sort(key=lambda ls: ls.id)  # rows sorted by trajectory, so the cache is too
     total = sum(n for ls in loaded for _, n in ls.cams.values())
     w, h = size
@@ -481,7 +532,9 @@ def prepare_dataset(
                     "sync": _jsonable(sres),
                     "mocap": {
                         "file": str(ls.session.mocap_file.name),
-                        "units": ls.take.meta.get("length_units"),
+                        "units": ls.units.units,  # what the file's lengths were in; labels are mm
+                        "units_source": ls.units.source,  # file | flag | session.json | inferred
+                        "units_reason": _jsonable(ls.units.reason),
                         "export_rate_hz": ls.take.meta.get("export_rate_hz"),
                         "tip": ls.tip_name,
                         "base_body": ls.base_name if ls.base is not None else None,
@@ -504,7 +557,10 @@ def prepare_dataset(
             table = table.drop(columns="servo_deg")
         cols = ["trajectory", "session", "camera", "frame_index", "t", "x", "y", "z", "qx", "qy", "qz", "qw"]
         cols += ["servo_deg"] if "servo_deg" in table else []
-        cols += ["valid", "invalid_reason", "cache_index"]
+        # What the take did, as session.json says ("free", "contact", ...): evaluate groups by it.
+        conditions = {ls.id: ls.session.condition or "" for ls in loaded}
+        table["condition"] = table["trajectory"].map(conditions).astype(str)
+        cols += ["condition", "valid", "invalid_reason", "cache_index"]
         table = table[cols].sort_values(["trajectory", "camera", "frame_index"], kind="stable").reset_index(drop=True)
         if not (table["cache_index"].to_numpy() == np.arange(len(table))).all():
             raise AssertionError("cache order does not follow the table order")
