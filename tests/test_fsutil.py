@@ -47,3 +47,22 @@ def test_read_json_names_the_file_and_the_problem(tmp_path):
     (tmp_path / "latin.json").write_bytes('{"notes": "caf\xe9"}'.encode("latin-1"))
     with pytest.raises(InputError, match=r"latin\.json: not UTF-8"):
         read_json(tmp_path / "latin.json", missing="")
+
+
+def test_ctrl_c_keeps_resumable_work_and_unwinds_the_rest(tmp_path):
+    from tipsense.errors import StoppedByUser
+    from tipsense.fsutil import KeepOnCtrlC
+
+    keep = KeepOnCtrlC("checkpoint.json")
+    with pytest.raises(KeyboardInterrupt):  # nothing to continue from yet: all removed
+        with atomic_dir(tmp_path / "a") as work, keep.guard(work):
+            (work / "split.json").write_text("{}")
+            raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == [] and not keep.stopped
+    with atomic_dir(tmp_path / "b") as work, keep.guard(work):
+        (work / "checkpoint.json").write_text('{"epoch": 3}')
+        raise KeyboardInterrupt
+    assert keep.stopped and (tmp_path / "b" / "checkpoint.json").is_file()
+    assert [p.name for p in tmp_path.iterdir()] == ["b"]
+    with pytest.raises(StoppedByUser, match=r"b: interrupted \(Ctrl-C\); its last checkpoint \(checkpoint.json, epoch 3\) is kept there; go on"):
+        keep.raise_if_stopped(tmp_path / "b", "go on")

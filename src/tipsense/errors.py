@@ -71,6 +71,12 @@ class Interrupted(BaseException):
     exit_code = 128 + 15  # what a shell reports for a process ended by SIGTERM
 
 
+class StoppedByUser(TipsenseError):
+    """Ctrl-C ended work that can be continued (its state was kept); exits like a shell's Ctrl-C."""
+
+    exit_code = 128 + 2
+
+
 def warn(message: str) -> None:
     """A problem worth knowing that does not stop the work: one ``warning: ...`` line on stderr."""
     print(f"warning: {message}", file=sys.stderr, flush=True)

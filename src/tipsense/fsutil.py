@@ -13,7 +13,7 @@ import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from .errors import InputError, OutputError, OutputExistsError
+from .errors import InputError, OutputError, OutputExistsError, StoppedByUser
 
 # errno values that mean "the output cannot be written there": the user's disk or permissions,
 # not a bug. Reported as one line naming the file, after the partial output is removed.
@@ -138,6 +138,33 @@ def atomic_file(final: str | Path, *, overwrite: bool = True) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+class KeepOnCtrlC:
+    """Work that can be continued later, such as a training run with a checkpoint: Ctrl-C inside
+    ``guard(work)`` ends the block normally when ``work/marker`` exists, so an enclosing atomic_dir
+    publishes the folder instead of deleting it; ``raise_if_stopped`` then says where it is.
+    Without the marker yet (nothing to continue from), Ctrl-C unwinds and removes everything."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+        self.stopped = False
+
+    @contextlib.contextmanager
+    def guard(self, work: Path | None) -> Iterator[None]:
+        try:
+            yield
+        except KeyboardInterrupt:
+            if work is None or not (Path(work) / self.marker).is_file():
+                raise
+            self.stopped = True
+
+    def raise_if_stopped(self, final: str | Path, hint: str) -> None:
+        if not self.stopped:
+            return
+        state = read_json(Path(final) / self.marker, missing="the kept state")
+        at = f", epoch {state['epoch']}" if isinstance(state, dict) and "epoch" in state else ""
+        raise StoppedByUser(f"{final}: interrupted (Ctrl-C); its last checkpoint ({self.marker}{at}) is kept there; {hint}")
 
 
 def open_npy_memmap(path: str | Path, dtype, shape: tuple[int, ...]):

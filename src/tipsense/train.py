@@ -34,7 +34,7 @@ from torch import nn
 
 from . import data as D
 from .errors import InputError, OutputExistsError, TipsenseError
-from .fsutil import atomic_dir, atomic_file, read_json, write_text_atomic
+from .fsutil import KeepOnCtrlC, atomic_dir, atomic_file, read_json, write_text_atomic
 from .models import DEFAULT_MODEL, MODELS, build_model, is_sequence, save_model
 from .preprocess import RESIZE_NAME, normalize, to_unit_float
 
@@ -312,7 +312,8 @@ def train(
             torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
     try:
         ctx = atomic_dir(out) if rank == 0 and not resume else contextlib.nullcontext(out if rank == 0 else None)
-        with ctx as work:
+        keep = KeepOnCtrlC("checkpoint.json")  # Ctrl-C after an epoch: keep the run for --resume
+        with ctx as work, keep.guard(work):
             if is_sequence(model):
                 from . import train_seq
 
@@ -331,6 +332,7 @@ def train(
     finally:
         if started_here:
             dist.destroy_process_group()
+    keep.raise_if_stopped(out, f"continue with: tipsense train {dataset} --out {out} --model {model} --resume")
     return summary
 
 

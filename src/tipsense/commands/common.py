@@ -69,6 +69,9 @@ def user_errors(fn):
         except Interrupted:
             typer.echo("error: terminated (SIGTERM); unfinished output removed", err=True)
             raise typer.Exit(Interrupted.exit_code) from None
+        except KeyboardInterrupt:
+            typer.echo("error: interrupted (Ctrl-C); unfinished output removed", err=True)
+            raise typer.Exit(128 + 2) from None
         except OSError as e:
             line = os_error_line(e)
             if line is None:
