@@ -63,7 +63,7 @@ def test_marker_centroid_moves_one_way_as_bend_grows(renderers):
     with_marker, without = renderers
     xs = []
     for bend in np.arange(0.0, 36.0, 5.0):
-        diff = with_marker.render(bend, 0.0).astype(int) - without.render(bend, 0.0).astype(int)
+        diff = with_marker.render_rest(bend, 0.0).astype(int) - without.render_rest(bend, 0.0).astype(int)
         mask = diff.mean(axis=2) > 20
         assert mask.sum() > 5, f"marker not visible at bend {bend}"
         xs.append(np.nonzero(mask)[1].mean())
@@ -72,14 +72,14 @@ def test_marker_centroid_moves_one_way_as_bend_grows(renderers):
 
 def test_image_is_a_lit_tube_bright_wall_dark_far_end_and_flash_saturates(renderers):
     _, plain = renderers
-    img = plain.render(0.0, 0.0).mean(axis=2)
+    img = plain.render_rest(0.0, 0.0).mean(axis=2)
     h, w = img.shape
     centre = img[h // 2 - 8 : h // 2 + 8, w // 2 - 8 : w // 2 + 8].mean()
     ring = np.concatenate([img[:, :10].ravel(), img[:, -10:].ravel()]).mean()
     assert ring > centre + 10  # LED light falls off down the tube
-    flash = plain.render(0.0, 0.0, flash=1.0)
+    flash = plain.render_rest(0.0, 0.0, flash=1.0)
     assert flash.mean() > 200 and flash.mean() > img.mean() + 100
-    half = plain.render(0.0, 0.0, flash=0.4).mean()
+    half = plain.render_rest(0.0, 0.0, flash=0.4).mean()
     assert img.mean() + 20 < half < flash.mean()
 
 

@@ -36,7 +36,9 @@ def test_study_has_one_raw_session_per_trajectory(tiny_study):
         assert session["schema"] == "tipsense.session/1"
         assert session["mocap"] == {"file": "mocap.csv", "tip": "tip", "base": "base"}
         assert 0 < session["cameras"]["cam0"]["exposure_s"] < 1 / 30
-        assert session["notes"] == "" and set(session) == {"schema", "cameras", "mocap", "servo", "finger", "notes"}
+        assert session["notes"] == ""
+        assert set(session) == {"schema", "cameras", "mocap", "servo", "finger", "condition", "notes"}
+        assert session["condition"] == study["sessions"][SESSIONS.index(name)]["condition"]
         servo = pd.read_csv(folder / "servo.csv")
         assert list(servo.columns) == ["t", "goal_deg", "present_deg"]
         assert 45 < 1 / np.median(np.diff(servo.t)) < 55 and servo.present_deg.max() > 20

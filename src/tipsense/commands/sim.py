@@ -18,12 +18,19 @@ def simulate(
     marker: bool = typer.Option(True, "--marker/--no-marker", help="White circular marker on the base."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed writes the same bytes."),
     size: str = typer.Option("480x360", "--size", help="Camera resolution WIDTHxHEIGHT."),
+    conditions: str = typer.Option(
+        "free,contact,payload,push", "--conditions",
+        help="Load scenarios mixed over the takes (take i gets the i-th, cycling): free, contact "
+             "(an object in the finger's path), payload (a mass at the tip), push (brief tip forces). "
+             "'free' alone gives a study with no loads."),
 ):
     """Record a simulated study with the digital twin of the rig."""
+    from ..sim.loads import parse_conditions
     from ..sim.study import simulate_study
 
     sessions = simulate_study(
-        out, trajectories=trajectories, seconds=seconds, marker=marker, seed=seed, size=parse_size(size)
+        out, trajectories=trajectories, seconds=seconds, marker=marker, seed=seed, size=parse_size(size),
+        conditions=parse_conditions(conditions),
     )
     typer.echo(f"wrote {len(sessions)} sessions to {out}")
 

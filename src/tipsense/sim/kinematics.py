@@ -1,8 +1,8 @@
 """Finger geometry and bending physics: from a servo-angle history to the tip pose in base frame B.
 
-The finger is two HSA tubes bent as one constant-curvature arc in the x-z plane (the standard
-reduced-order model of soft continuum robots). What makes the servo angle alone insufficient, as in
-real HSAs, is modelled explicitly: a play (backlash) hysteresis operator, a first-order
+The servo sets the finger's rest bend (its shape and the loads on it are in shape.py and loads.py).
+What makes the servo angle alone insufficient even for the free finger, as in real HSAs, is
+modelled explicitly: a play (backlash) hysteresis operator, a first-order
 viscoelastic lag, slow creep over the session and a permanent set that grows with wear.
 """
 
@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 TUBE_LENGTH_MM = 101.6  # seed paper, section 3.1.1
 TUBE_OUTER_DIAMETER_MM = 25.6  # seed paper
@@ -40,6 +39,11 @@ class Build:
     cam_offset_mm: tuple = (0.0, 0.0)  # camera position offset in the tube cross-section (x, y)
     cam_tilt_deg: tuple = (0.0, 0.0)  # camera tilt about its x and y axes
     cam_roll_deg: float = 0.0  # camera roll about its optical axis
+    # stiffness of the pair of tubes (see shape.py): in-plane bending, out-of-plane / in-plane, torsion.
+    # 3e4 N mm^2 puts a 1 N tip force about 11 mm away on the straight finger, as soft HSA fingers do.
+    bend_stiffness_nmm2: float = 3.2e4
+    lateral_stiffness_ratio: float = 2.8  # the two tubes side by side resist bending toward +-y more
+    torsion_stiffness_nmm2: float = 1.2e4
 
     @property
     def inner_radius_mm(self) -> float:
@@ -70,6 +74,9 @@ def draw_build(rng: np.random.Generator, name: str) -> Build:
         cam_offset_mm=tuple(float(v) for v in rng.normal(0, 0.3, 2)),
         cam_tilt_deg=tuple(float(v) for v in rng.normal(0, 1.0, 2)),
         cam_roll_deg=float(rng.normal(0, 3.0)),
+        bend_stiffness_nmm2=float(rng.uniform(2.5e4, 4.0e4)),
+        lateral_stiffness_ratio=float(rng.uniform(2.2, 3.5)),
+        torsion_stiffness_nmm2=float(rng.uniform(0.9e4, 1.6e4)),
     )
 
 
@@ -108,36 +115,9 @@ def bend_history(servo_deg: np.ndarray, dt: float, build: Build, wear: float) ->
     return lagged + creep + permanent_set
 
 
-def shape(bend_deg, build: Build):
-    """Secondary deformation that comes with a bend: (extension fraction, y drift mm, twist deg)."""
-    th = np.radians(np.asarray(bend_deg, float))
-    full = np.radians(build.bend_gain_deg)
-    frac = th / full
-    return build.extension_per_rad * th, build.y_drift_mm * frac**2, build.twist_deg * frac
-
-
-def arc_point(s, bend_rad, arc_len):
-    """Centre line point at arc length ``s`` of an arc bent by ``bend_rad`` over ``arc_len`` (x, z)."""
-    s = np.asarray(s, float)
-    k = np.asarray(bend_rad, float) / arc_len
-    small = np.abs(k) < 1e-9
-    ks = k * s
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.where(small, 0.5 * k * s * s, (1 - np.cos(ks)) / np.where(small, 1, k))
-        z = np.where(small, s, np.sin(ks) / np.where(small, 1, k))
-    return x, z
-
-
 def tip_pose(bend_deg, build: Build):
-    """Tip rigid body pose in frame B for bend angle(s): positions (N, 3) mm and quaternions (N, 4) xyzw."""
-    bend_deg = np.atleast_1d(np.asarray(bend_deg, float))
-    ext, y_drift, twist = shape(bend_deg, build)
-    th = np.radians(bend_deg)
-    arc_len = build.length_mm * (1 + ext)
-    x, z = arc_point(arc_len, th, arc_len)
-    # the rigid tip piece continues along the end tangent; the pivot sits on its top, on the centre line
-    x = x + build.tip_offset_mm * np.sin(th)
-    z = z + build.tip_offset_mm * np.cos(th)
-    pos = np.stack([x, y_drift, z], axis=1)
-    rot = Rotation.from_euler("y", th[:, None]) * Rotation.from_euler("z", np.radians(twist)[:, None])
-    return pos, rot.as_quat()
+    """Tip rigid body pose in frame B of the unloaded finger at bend angle(s): positions (N, 3) mm and
+    quaternions (N, 4) xyzw, the forward kinematics of its rest shape (shape.py)."""
+    from .shape import rest_strains, tip_pose_from_strains
+
+    return tip_pose_from_strains(rest_strains(bend_deg, build), build)

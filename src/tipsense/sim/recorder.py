@@ -15,9 +15,11 @@ import numpy as np
 import pandas as pd
 
 from ..io.videowrite import VideoWriter
-from .kinematics import Build, bend_history, tip_pose
+from .kinematics import Build, bend_history
+from .loads import Scenario, apply as apply_load, draw_scenario
 from .mocap import add_noise, draw_base_pose, to_booth, untracked_mask, write_motive_csv
-from .renderer import CameraRenderer, Look, flicker_factor
+from .renderer import CameraRenderer, Look, flicker_factor, view_from_strains
+from .shape import N_SEGMENTS, tip_pose_from_strains
 from .trajectories import servo_goal, servo_present
 
 FPS = 30.0
@@ -50,14 +52,18 @@ class SessionPlan:
     wear: float
     exposure_s: dict
     look: Look
+    scenario: Scenario = Scenario()
 
 
-def plan_session(name: str, seconds: float, wear: float, look: Look, rng: np.random.Generator) -> SessionPlan:
+def plan_session(name: str, seconds: float, wear: float, look: Look, rng: np.random.Generator,
+                 condition: str = "free", build: Build | None = None) -> SessionPlan:
     offset = float(rng.uniform(0.2, 3.0))
     cam_start = float(rng.uniform(0.3, 1.0))
     flash_on = max(cam_start + float(rng.uniform(0.8, 1.3)), offset + float(rng.uniform(0.3, 0.6)))
     flash_off = flash_on + float(rng.uniform(0.8, 1.2))
     end = flash_off + seconds
+    motion_start = flash_off + float(rng.uniform(0.4, 1.0))
+    scenario = draw_scenario(condition, rng, build or Build("A"), t0=motion_start, t1=end)
     return SessionPlan(
         name=name,
         seconds=seconds,
@@ -66,7 +72,7 @@ def plan_session(name: str, seconds: float, wear: float, look: Look, rng: np.ran
         cam1_delay_s=float(rng.uniform(0.002, 0.008)),
         flash_on_s=flash_on,
         flash_off_s=flash_off,
-        motion_start_s=flash_off + float(rng.uniform(0.4, 1.0)),
+        motion_start_s=motion_start,
         end_s=end,
         mocap_end_s=end + float(rng.uniform(0.3, 1.0)),
         length_units=str(rng.choice(["Millimeters", "Meters"], p=[0.75, 0.25])),
@@ -81,6 +87,7 @@ def plan_session(name: str, seconds: float, wear: float, look: Look, rng: np.ran
         wear=wear,
         exposure_s={"cam0": look.exposure_s, "cam1": look.exposure_s},
         look=look,
+        scenario=scenario,
     )
 
 
@@ -93,6 +100,19 @@ def _camera_times(plan: SessionPlan, rng: np.random.Generator) -> dict[str, np.n
     return out
 
 
+def _load_columns(scenario: Scenario, strains, force, point, contact) -> dict:
+    """Truth columns of the load and the shape: the applied force (N, in B) and where it acts (mm, in B),
+    whether an obstacle holds the finger, and each segment's strain (1/mm; tip pose = their kinematics)."""
+    cols = {"condition": scenario.condition,
+            "fx_n": force[:, 0], "fy_n": force[:, 1], "fz_n": force[:, 2],
+            "load_x": point[:, 0], "load_y": point[:, 1], "load_z": point[:, 2],
+            "in_contact": (contact & (scenario.condition == "contact")).astype(int)}
+    for i in range(N_SEGMENTS):
+        for j, axis in enumerate("xyz"):
+            cols[f"k{i + 1}{axis}"] = strains[:, i, j]
+    return cols
+
+
 def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.random.Generator, advance=None) -> None:
     """Write ``folder`` (must exist, empty) with cam0/cam1.mp4, mocap.csv, servo.csv, session.json, truth/."""
     folder = Path(folder)
@@ -102,7 +122,7 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
     present = servo_present(goal, DT)
     bend = bend_history(present, DT, build, plan.wear)
 
-    # --- cameras
+    # --- cameras: each frame renders the loaded shape at its exposure start
     times = _camera_times(plan, rng)
     look = plan.look
     frames_rows = []
@@ -111,32 +131,35 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
         e = plan.exposure_s[cam]
         b = np.interp(t, grid, bend)
         sv = np.interp(t, grid, present)
+        strains, force, point, contact = apply_load(plan.scenario, t, b, build)
+        view = view_from_strains(strains, build)
         overlap = np.clip(np.minimum(t + e, plan.flash_off_s) - np.maximum(t, plan.flash_on_s), 0, None) / e
         flick = flicker_factor(t, look)
         renderer = CameraRenderer(build, cam, size, look, seed=int(rng.integers(2**31)))
         with VideoWriter(folder / f"{cam}.mp4", size[0], size[1], FPS) as vw:
             for k in range(len(t)):
-                vw.write(renderer.render(b[k], sv[k], flicker=flick[k], flash=overlap[k]), t[k])
+                vw.write(renderer.render(view[k], sv[k], flicker=flick[k], flash=overlap[k]), t[k])
                 if advance:
                     advance(1)
         del renderer
-        pos, quat = tip_pose(b, build)
+        pos, quat = tip_pose_from_strains(strains, build)
         frames_rows.append(
             pd.DataFrame(
                 {"camera": cam, "frame_index": np.arange(len(t)), "t": t,
                  "x": pos[:, 0], "y": pos[:, 1], "z": pos[:, 2],
                  "qx": quat[:, 0], "qy": quat[:, 1], "qz": quat[:, 2], "qw": quat[:, 3],
-                 "bend_deg": b, "servo_deg": sv}
+                 "bend_deg": b, "servo_deg": sv, **_load_columns(plan.scenario, strains, force, point, contact)}
             )
         )
-    pd.concat(frames_rows).to_csv(folder / "truth" / "frames.csv", index=False, float_format="%.6f")
+    pd.concat(frames_rows).to_csv(folder / "truth" / "frames.csv", index=False, float_format="%.9g")
 
     # --- motion capture
     n_m = int((plan.mocap_end_s - plan.mocap_to_host_s) * MOCAP_HZ) + 1
     t_m = np.arange(n_m) / MOCAP_HZ
     t_host = t_m + plan.mocap_to_host_s
     bm = np.interp(t_host, grid, bend)
-    tip_p, tip_q = tip_pose(bm, build)
+    strains_m, force_m, point_m, contact_m = apply_load(plan.scenario, t_host, bm, build)
+    tip_p, tip_q = tip_pose_from_strains(strains_m, build)
     base_p, base_q = draw_base_pose(rng)
     in_flash = (t_host >= plan.flash_on_s) & (t_host <= plan.flash_off_s)
     bodies, tracked = {}, {}
@@ -159,8 +182,9 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
          "qx": tip_q[:, 0], "qy": tip_q[:, 1], "qz": tip_q[:, 2], "qw": tip_q[:, 3],
          **{f"base_{k}": np.full(n_m, v) for k, v in zip(("x", "y", "z"), base_p)},
          **{f"base_{k}": np.full(n_m, v) for k, v in zip(("qx", "qy", "qz", "qw"), base_q)},
-         "tip_tracked": tracked["tip"].astype(int), "base_tracked": tracked["base"].astype(int)}
-    ).to_csv(folder / "truth" / "mocap.csv", index=False, float_format="%.6f")
+         "tip_tracked": tracked["tip"].astype(int), "base_tracked": tracked["base"].astype(int),
+         **_load_columns(plan.scenario, strains_m, force_m, point_m, contact_m)}
+    ).to_csv(folder / "truth" / "mocap.csv", index=False, float_format="%.9g")
 
     # --- servo log (host clock, ~50 Hz with scheduling jitter)
     n_s = int(grid[-1] * SERVO_HZ)
@@ -178,10 +202,11 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
         "mocap": {"file": "mocap.csv", "tip": "tip", "base": "base"},
         "servo": "servo.csv",
         "finger": {"build": build.name, "marker": bool(look.marker)},
+        "condition": plan.scenario.condition,  # as a lab notes it: free, contact, payload or push
         "notes": "",
     }
     (folder / "session.json").write_text(json.dumps(session, indent=2) + "\n", encoding="utf-8")
-    plan_dict = {k: v for k, v in plan.__dict__.items() if k != "look"}
+    plan_dict = {k: v for k, v in plan.__dict__.items() if k not in ("look", "scenario")}
     truth = {
         "schema": "tipsense.truth/1",
         "mocap_to_host_s": plan.mocap_to_host_s,
@@ -189,5 +214,6 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
         "base_pose": {"p": base_p.tolist(), "q": base_q.tolist()},
         "build": build.to_dict(),
         "session": {**plan_dict, "look": look.to_dict()},
+        "scenario": plan.scenario.to_dict(),
     }
     (folder / "truth" / "truth.json").write_text(json.dumps(truth, indent=2) + "\n", encoding="utf-8")

@@ -1,10 +1,19 @@
 """What a tip camera sees inside its bent HSA tube, rendered fast enough to record studies.
 
-Geometry is ray-traced once per build and camera (sphere tracing inside the arc-shaped tube, at a
-reduced resolution and for a ladder of bend levels); per session the lattice texture, LED light,
-wear and ambient leakage are evaluated on those hit maps at full resolution; per frame two bend
-levels are blended, the rotating socket (and marker) at the far end is shaded, flicker, flash and
-sensor noise are added and a tone curve maps light to 8-bit RGB.
+Geometry: rays are sphere-traced once per build (cached) inside the tube bent as two constant
+curvature segments, at a quarter of the output resolution, on a grid of (outer, inner) segment
+bends in one plane, over a square that covers the image turned any way. Each traced ray keeps
+where it lands on the unrolled tube (material coordinate along the tube, negative on the base,
+and the angle around it) and how much LED light reaches it there.
+
+Per frame the view is built from the actual shape (see ``view_from_strains``): the four grid
+nodes around its two segment bends are blended, which moves the landing points continuously
+(one shape, never two images cross-faded), the map is turned to the shape's bending direction,
+the wall is turned by the twist between each point and the camera, the base by the socket's angle
+and the twist, and the result is upsampled and looked up in a material texture (slits, holes,
+print layers, wear and dirt, the socket top) prefiltered for the pixel footprint at each place.
+Light, room leak through the slits, flicker, flash and sensor noise follow, and a tone curve maps
+light to 8-bit RGB.
 """
 
 from __future__ import annotations
@@ -14,20 +23,24 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .kinematics import Build, arc_point, shape
+from .kinematics import Build
+from .shape import N_SEGMENTS, segment_lengths
 
 HFOV_DEG = 110.0  # wide-angle Pi camera lens (horizontal field of view)
 LENS_K1 = -0.06  # barrel distortion of the f-theta lens: r = f * th * (1 + k1 th^2)
-BEND_LEVELS_DEG = np.linspace(0.0, 100.0, 49)  # ray-hit maps are precomputed on this ladder
-MAP_DIVISOR = 3  # hit maps are traced at 1/3 of the output resolution and interpolated
-N_SLITS_AROUND = 12  # auxetic lattice: slits per row around the circumference
-ROW_PITCH_MM = 3.6
-SLIT_LENGTH_MM = 4.6
-SLIT_WIDTH_MM = 0.75
-SLIT_SLANT_DEG = 38.0
+GRID_DEG = np.arange(-30.0, 70.1, 10.0)  # per-segment bends at which rays are traced (both segments)
+MAX_DIVISOR = 6  # rays are traced at up to 1/6 of the output resolution and upsampled
+# auxetic lattice, as in the reference photo: many long thin slits per row, slanted a little
+N_SLITS_AROUND = 24
+ROW_PITCH_MM = 2.2
+SLIT_LENGTH_MM = 3.6
+SLIT_WIDTH_MM = 0.45
+SLIT_SLANT_DEG = 12.0  # from the circumferential direction; mirrored on the other tube
 SOLID_END_MM = 13.0  # solid ring at each end of the tube, with a few round holes
 LED_D0_MM = 15.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
 TONE_GAIN = 12.0  # exposure: linear radiance -> sensor signal before the tone curve
+ATLAS_COLUMNS = 1024  # texels around the tube (a power of two: render wraps with a bit mask)
+N_VIEW = 5  # view vector: outer bend, inner bend (rad, in the bending plane), bending direction, twists
 
 
 @dataclass(frozen=True)
@@ -50,16 +63,50 @@ class Look:
         return asdict(self)
 
 
-def _camera_rays(width: int, height: int, mw: int, mh: int, build: Build):
-    """Unit ray directions in the camera frame for an mw x mh grid spanning the full image."""
-    f = (width / 2) / np.radians(HFOV_DEG / 2)
-    xs = (np.arange(mw) + 0.5) * width / mw - width / 2
-    ys = (np.arange(mh) + 0.5) * height / mh - height / 2
-    px, py = np.meshgrid(xs, ys)
+# ----------------------------------------------------------------------------------------- view
+def view_from_strains(strains: np.ndarray, build: Build) -> np.ndarray:
+    """(N, 5) camera views of (N, S, 3) shapes: outer and inner segment bend (rad) along the bending
+    direction, that direction (rad, azimuth in the camera's tube frame, 0 = +x), and the twist (rad)
+    over the outer and the inner segment.
+
+    Bends across the bending direction are dropped (the grid holds in-plane shapes only); they are
+    the part of an out-of-plane load that does not lie along the summed bend.
+    """
+    strains = np.asarray(strains, float)
+    lengths = segment_lengths(strains, build)
+    rest_len = build.length_mm / strains.shape[1]
+    outer, inner = strains[:, -1], strains[:, 0]
+    # direction the centre line turns toward, in each segment's frame: k x z = (ky, -kx)
+    b_out = np.stack([outer[:, 1], -outer[:, 0]], 1) * lengths[:, -1:]
+    b_in = np.stack([inner[:, 1], -inner[:, 0]], 1) * lengths[:, :1]
+    tw_out, tw_in = outer[:, 2] * rest_len, inner[:, 2] * rest_len
+    # the inner segment's frame is turned by the outer segment's twist relative to the camera
+    c, s = np.cos(-tw_out), np.sin(-tw_out)
+    b_in = np.stack([c * b_in[:, 0] - s * b_in[:, 1], s * b_in[:, 0] + c * b_in[:, 1]], 1)
+    total = b_out + b_in
+    psi = np.where(np.hypot(total[:, 0], total[:, 1]) > 1e-9, np.arctan2(total[:, 1], total[:, 0]), 0.0)
+    u = np.stack([np.cos(psi), np.sin(psi)], 1)
+    return np.stack([np.sum(b_out * u, 1), np.sum(b_in * u, 1), psi, tw_out, tw_in], axis=1)
+
+
+def in_plane_strains(theta_out: float, theta_in: float, build: Build) -> np.ndarray:
+    """(S, 3) strains of the in-plane shape whose outer and inner segments bend by the given angles (rad)."""
+    rest_len = build.length_mm / N_SEGMENTS
+    k = np.zeros((N_SEGMENTS, 3))
+    k[:, 1] = np.linspace(theta_in, theta_out, N_SEGMENTS) / rest_len
+    # segment_lengths stretches a segment with its bend; the angle is over the stretched length
+    k[:, 1] /= segment_lengths(k[None], build)[0] / rest_len
+    return k
+
+
+# -------------------------------------------------------------------------------------- tracing
+def _camera_rays(px: np.ndarray, py: np.ndarray, f: float, build: Build) -> np.ndarray:
+    """Unit ray directions in the camera frame for pixel offsets (px, py) from the image centre."""
     r = np.hypot(px, py) / f
     th = r.copy()
     for _ in range(6):  # Newton: invert r = th (1 + k1 th^2)
         th -= (th * (1 + LENS_K1 * th**2) - r) / (1 + 3 * LENS_K1 * th**2)
+    th = np.minimum(th, np.radians(89.0))  # the square traced around the image reaches past the lens
     phi = np.arctan2(py, px)
     d = np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.cos(th)], axis=-1)
     tx, ty = np.radians(build.cam_tilt_deg)
@@ -69,123 +116,330 @@ def _camera_rays(width: int, height: int, mw: int, mh: int, build: Build):
     return d.reshape(-1, 3) @ (ry @ rx).T
 
 
-def _trace_level(build: Build, cam: str, bend_deg: float, rays_cam: np.ndarray) -> np.ndarray:
-    """Sphere-trace all rays in the tube bent by ``bend_deg``; returns (8, N) hit fields."""
-    ext, _, twist = shape(bend_deg, build)
-    th = np.radians(bend_deg)
-    s_len = build.length_mm * (1 + ext)
-    r_in = build.inner_radius_mm
-    y_t = (-1 if cam == "cam0" else 1) * build.spacing_mm / 2
-    big = 1e7
-    R = s_len / th if th > 1e-6 else big
-    th_eff = s_len / R
-    ex, ez = arc_point(s_len, th_eff, s_len)
-    T = np.array([np.sin(th_eff), 0, np.cos(th_eff)])
-    N = np.array([np.cos(th_eff), 0, -np.sin(th_eff)])
-    Y = np.array([0.0, 1.0, 0.0])
-    roll = np.radians(build.cam_roll_deg + twist)
+def _rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations about unit ``axis`` (3,) by ``angle`` (N,)."""
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = np.asarray(angle, float)[:, None, None]
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
+
+
+class _Centreline:
+    """The tube's centre line for bending-only strains: constant-curvature arcs from the base."""
+
+    def __init__(self, strains: np.ndarray, build: Build):
+        k = np.array(strains, float)
+        k[:, 2] = 0.0  # twist does not move a round tube's wall; it turns the texture (see render)
+        self.lengths = segment_lengths(k[None], build)[0]
+        self.rest_len = build.length_mm / len(k)
+        self.segs = []
+        R, p, s0 = np.eye(3), np.zeros(3), 0.0
+        for ki, li in zip(k, self.lengths):
+            kappa = float(np.hypot(ki[0], ki[1]))
+            seg = {"R": R, "p": p, "kappa": kappa, "len": li, "s0": s0}
+            if kappa > 1e-7:
+                axis = R @ np.array([ki[0], ki[1], 0.0]) / kappa  # binormal
+                seg["axis"] = axis
+                seg["u0"] = -(R @ np.array([ki[1], -ki[0], 0.0]) / kappa)  # centre -> start point
+                seg["c"] = p - seg["u0"] / kappa
+                Rend = _rodrigues(axis, np.array([kappa * li]))[0] @ R
+                pend = seg["c"] + (np.cos(kappa * li) * seg["u0"] + np.sin(kappa * li) * (R[:, 2])) / kappa
+            else:
+                Rend, pend = R, p + R[:, 2] * li
+            seg["end"] = pend
+            if kappa > 1e-7:
+                seg["w0"] = np.cross(seg["axis"], seg["u0"])  # the start tangent
+                seg["w1"] = np.cross((pend - seg["c"]) * kappa, seg["axis"])  # minus the end tangent
+            self.segs.append(seg)
+            R, p, s0 = Rend, pend, s0 + li
+        self.top_R, self.top_p = R, p
+
+    def distance(self, qx, qy, qz) -> np.ndarray:
+        """Distance from points (component arrays) to the centre line: the hot loop of the tracer, so
+        written out per component with no frames computed."""
+        best = None
+        for seg in self.segs:
+            if seg["kappa"] > 1e-7:
+                c, ax = seg["c"], seg["axis"]
+                rx, ry, rz = qx - c[0], qy - c[1], qz - c[2]
+                rb = rx * ax[0] + ry * ax[1] + rz * ax[2]
+                px, py, pz = rx - rb * ax[0], ry - rb * ax[1], rz - rb * ax[2]
+                w0, w1 = seg["w0"], seg["w1"]  # inside the arc's wedge: past the start and end radii
+                inside = ((px * w0[0] + py * w0[1] + pz * w0[2]) >= 0) & ((px * w1[0] + py * w1[1] + pz * w1[2]) >= 0)
+                d_arc = np.hypot(np.sqrt(px * px + py * py + pz * pz) - 1 / seg["kappa"], rb)
+                p0, p1 = seg["p"], seg["end"]
+                d0 = (qx - p0[0]) ** 2 + (qy - p0[1]) ** 2 + (qz - p0[2]) ** 2
+                d1 = (qx - p1[0]) ** 2 + (qy - p1[1]) ** 2 + (qz - p1[2]) ** 2
+                d = np.where(inside, d_arc, np.sqrt(np.minimum(d0, d1)))
+            else:
+                t, p0 = seg["R"][:, 2], seg["p"]
+                rx, ry, rz = qx - p0[0], qy - p0[1], qz - p0[2]
+                sl = np.clip(rx * t[0] + ry * t[1] + rz * t[2], 0.0, seg["len"])
+                d = np.sqrt((rx - sl * t[0]) ** 2 + (ry - sl * t[1]) ** 2 + (rz - sl * t[2]) ** 2)
+            best = d if best is None else np.minimum(best, d)
+        return best
+
+    def closest(self, q: np.ndarray):
+        """Distance to the centre line, the material coordinate v (mm of unstretched tube) and the frame
+        axes x, y (N, 3) at the closest point, for points q (N, 3)."""
+        best = None
+        for i, seg in enumerate(self.segs):
+            R = seg["R"]
+            if seg["kappa"] > 1e-7:
+                kap = seg["kappa"]
+                r = q - seg["c"]
+                rb = r @ seg["axis"]
+                rp = r - rb[:, None] * seg["axis"]
+                phi = np.arctan2(rp @ R[:, 2], rp @ seg["u0"])
+                phi_c = np.clip(phi, 0.0, kap * seg["len"])
+                far = (phi < 0) & (phi < -(2 * np.pi - kap * seg["len"]) / 2)  # nearer the end across the gap
+                phi_c = np.where(far, kap * seg["len"], phi_c)
+                pt = seg["c"] + (np.cos(phi_c)[:, None] * seg["u0"] + np.sin(phi_c)[:, None] * R[:, 2]) / kap
+                Rot = _rodrigues(seg["axis"], phi_c) @ R
+                s_loc = phi_c / kap
+            else:
+                s_loc = np.clip((q - seg["p"]) @ R[:, 2], 0.0, seg["len"])
+                pt = seg["p"] + s_loc[:, None] * R[:, 2]
+                Rot = np.broadcast_to(R, (len(q), 3, 3))
+            d = np.linalg.norm(q - pt, axis=1)
+            v = i * self.rest_len + s_loc / (seg["len"] / self.rest_len)
+            cand = (d, v, Rot[:, :, 0], Rot[:, :, 1], pt)
+            if best is None:
+                best = cand
+            else:
+                take = d < best[0]
+                best = tuple(np.where(take[:, None] if b.ndim == 2 else take, c, b) for b, c in zip(best, cand))
+        return best
+
+
+def _camera_pose(cl: _Centreline, build: Build):
+    """Camera axes (columns, in the tube's base frame) and position: on the top of the tube, looking down it."""
+    T, N, Y = cl.top_R[:, 2], cl.top_R[:, 0], cl.top_R[:, 1]
+    roll = np.radians(build.cam_roll_deg)
     xc = np.cos(roll) * N + np.sin(roll) * (-Y)
     yc = np.cross(-T, xc)
-    basis = np.stack([xc, yc, -T], axis=1)  # camera axes as columns, in B
-    d = rays_cam @ basis.T
     ox, oy = build.cam_offset_mm
-    p0 = np.array([ex, y_t, ez]) + ox * N + oy * Y
+    return np.stack([xc, yc, -T], axis=1), cl.top_p + ox * N + oy * Y
+
+
+def trace_fields(strains: np.ndarray, build: Build, rays_cam: np.ndarray) -> np.ndarray:
+    """Sphere-trace rays (camera frame) in the tube of the given (S, 3) shape: (5, N) fields
+    v (material mm along the tube; on the base, minus the distance from the rim), cos and sin of the
+    angle around the tube (0 toward the frame's +x, pi/2 toward +y; continuous onto the base), and
+    the LED light reaching the hit point (incidence and distance falloff), and 1 where it is the base."""
+    cl = _Centreline(strains, build)
+    r_in = build.inner_radius_mm
+    basis, p0 = _camera_pose(cl, build)
+    d = rays_cam @ basis.T
     t = np.zeros(len(d))
     active = np.arange(len(d))
-    for _ in range(120):  # sphere tracing; converged rays drop out of the active set
-        da = d[active]
-        ta = t[active]
-        X = p0[0] + ta * da[:, 0]
-        Yp = p0[1] - y_t + ta * da[:, 1]
-        Z = p0[2] + ta * da[:, 2]
-        dist = np.hypot(R - np.hypot(R - X, Z), Yp)
-        sdf = np.minimum(r_in - dist, Z)
+    dx, dy, dz = d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()
+    ta = t.copy()
+    for _ in range(100):  # sphere tracing; converged rays drop out of the active set
+        qx, qy, qz = p0[0] + ta * dx, p0[1] + ta * dy, p0[2] + ta * dz
+        sdf = np.minimum(r_in - cl.distance(qx, qy, qz), qz)
         go = sdf > 2e-3
-        t[active[go]] = ta[go] + sdf[go]
-        active = active[go]
+        if not go.all():
+            t[active[~go]] = ta[~go]
+            active, ta, sdf = active[go], ta[go], sdf[go]
+            dx, dy, dz = dx[go], dy[go], dz[go]
         if not len(active):
             break
-    p = p0 + t[:, None] * d
-    X, Yp, Z = p[:, 0], p[:, 1] - y_t, p[:, 2]
-    dx = R - X
-    rho = np.hypot(dx, Z)
-    dr = R - rho
-    dist = np.maximum(np.hypot(dr, Yp), 1e-9)
-    is_base = (Z <= (r_in - dist) + 1e-3).astype(float)
-    s = np.clip(np.arctan2(Z, dx) * R, 0.0, s_len)
-    alpha = np.arctan2(Yp, dr)  # 0 toward the centre of curvature (+x when straight), pi/2 toward +y
-    # incidence: wall normal is radial from the centre line; base normal is +z
-    radial = np.stack([(rho - R) * (X - R) / rho, Yp, (rho - R) * Z / rho], axis=1) / dist[:, None]
-    cos_wall = np.abs(np.einsum("ij,ij->i", radial, d))
-    cos_inc = np.where(is_base > 0.5, np.abs(d[:, 2]), cos_wall)
-    v_mat = s / (1 + ext)  # material coordinate: the lattice stretches with the tube
-    # on the base, alpha stays continuous with the wall so interpolated maps have no seam
-    return np.stack([is_base, v_mat, np.cos(alpha), np.sin(alpha), t, cos_inc, X, Yp])
+        ta = ta + sdf
+    t[active] = ta
+    q = p0 + t[:, None] * d
+    dist, v, ax, ay, pt = cl.closest(q)
+    on_base = q[:, 2] < (r_in - dist) + 1e-3
+    rel = q - pt
+    alpha = np.arctan2(np.einsum("ij,ij->i", rel, ay), np.einsum("ij,ij->i", rel, ax))
+    base_alpha = np.arctan2(q[:, 1], q[:, 0])
+    alpha = np.where(on_base, base_alpha, alpha)
+    v = np.where(on_base, -(r_in - np.hypot(q[:, 0], q[:, 1])), v)
+    normal = np.where(on_base[:, None], np.array([0.0, 0.0, 1.0]), rel / np.maximum(dist, 1e-9)[:, None])
+    cos_inc = np.abs(np.einsum("ij,ij->i", normal, d))
+    light = (0.25 + 0.75 * cos_inc) / (1 + (t / LED_D0_MM) ** 2)
+    return np.stack([v, np.cos(alpha), np.sin(alpha), light, on_base.astype(float)])
 
 
-@functools.lru_cache(maxsize=16)
-def hit_maps(build: Build, cam: str, width: int, height: int) -> np.ndarray:
-    """(levels, 8, mh, mw) float32 hit fields for every bend level (cached per build and camera)."""
-    mw, mh = max(32, width // MAP_DIVISOR), max(24, height // MAP_DIVISOR)
-    rays = _camera_rays(width, height, mw, mh, build)
-    out = np.stack([_trace_level(build, cam, b, rays).reshape(8, mh, mw) for b in BEND_LEVELS_DEG])
-    return out.astype(np.float32)
+def _divisor(width: int, height: int) -> int:
+    for f in (MAX_DIVISOR, 4, 3, 2, 1):
+        if width % f == 0 and height % f == 0 and width // f >= 8 and height // f >= 6:
+            return f
+    return 1
 
 
-def _axis_weights(n_out: int, n_in: int):
-    x = np.clip((np.arange(n_out) + 0.5) * n_in / n_out - 0.5, 0, n_in - 1)
-    i0 = np.minimum(x.astype(int), n_in - 2)
-    return i0, (x - i0).astype(np.float32)
+def _focal(width: int) -> float:
+    return (width / 2) / np.radians(HFOV_DEG / 2)
 
 
-def _upsample(fields: np.ndarray, h: int, w: int) -> np.ndarray:
-    """Bilinear, pixel-centre aligned upsampling of (C, mh, mw) maps to (C, h, w)."""
-    y0, wy = _axis_weights(h, fields.shape[1])
-    x0, wx = _axis_weights(w, fields.shape[2])
-    rows = fields[:, y0, :] * (1 - wy)[None, :, None] + fields[:, y0 + 1, :] * wy[None, :, None]
-    return rows[:, :, x0] * (1 - wx) + rows[:, :, x0 + 1] * wx
+@functools.lru_cache(maxsize=8)
+def view_grid(build: Build, width: int, height: int) -> np.ndarray:
+    """(G, G, 5, D, D) float32 traced fields on the square that covers the image at any turn, for every
+    pair of (outer, inner) grid bends; shared by both cameras (their tubes bend alike)."""
+    f_div = _divisor(width, height)
+    side = int(np.ceil(np.hypot(width, height) / f_div)) + 2
+    c = (np.arange(side) + 0.5 - side / 2) * f_div
+    px, py = np.meshgrid(c, c)
+    rays = _camera_rays(px, py, _focal(width), build)
+    g = np.radians(GRID_DEG)
+    out = np.empty((len(g), len(g), 5, side, side), np.float32)
+    for i, th_out in enumerate(g):
+        for j, th_in in enumerate(g):
+            out[i, j] = trace_fields(in_plane_strains(th_out, th_in, build), build, rays).reshape(5, side, side)
+    return out
 
 
+# -------------------------------------------------------------------------------------- texture
 def _smooth_mask(sd, fw):
     return np.clip(0.5 - sd / fw, 0.0, 1.0)
 
 
-def _wall_texture(v, alpha, fw, build: Build, cam: str, twist_deg: float, look: Look):
-    """Slit (hole) mask and wall albedo on the unrolled tube at material coords (v mm, alpha rad)."""
+def _footprint(v: np.ndarray, build: Build, width: int) -> np.ndarray:
+    """Pixel footprint (mm) on the wall at material coordinate v, seen from the camera of the straight tube."""
     r_in = build.inner_radius_mm
-    hand = -1.0 if cam == "cam0" else 1.0  # the two tubes are printed with mirrored handedness
-    L = build.length_mm
-    u = (alpha + build.pattern_phase) * r_in - np.radians(twist_deg) * r_in * v / L
+    dist2 = (build.length_mm - v) ** 2 + r_in**2
+    wall = dist2 / (_focal(width) * r_in)  # grazing: footprint grows with the square of the distance
+    base = np.sqrt(build.length_mm**2 + np.maximum(v, -r_in) ** 2) / _focal(width)
+    return np.where(v < 0, base, wall)
+
+
+def _atlas_rows(build: Build, width: int) -> np.ndarray:
+    """Material coordinates of the texture's rows: finer where the camera sees the wall up close."""
+    v, rows = -build.inner_radius_mm, []
+    while v < build.length_mm:
+        rows.append(v)
+        v += float(np.clip(0.6 * _footprint(np.array(v), build, width), 0.03, 0.5))
+    return np.array(rows + [build.length_mm])
+
+
+def _slit_distance(u, v, hand: float, r_in: float):
+    """Signed distance (mm) to the nearest slit of the staggered, slanted lattice (negative inside);
+    u, v in mm on the unrolled tube."""
     pu = 2 * np.pi * r_in / N_SLITS_AROUND
-    row = np.floor(v / ROW_PITCH_MM)
-    du = np.mod(u + (row % 2) * pu / 2, pu) - pu / 2
-    dv = v - (row + 0.5) * ROW_PITCH_MM
     b = np.radians(SLIT_SLANT_DEG) * hand
-    a_ = du * np.cos(b) + dv * np.sin(b)
-    b_ = -du * np.sin(b) + dv * np.cos(b)
-    sd = np.hypot(np.maximum(np.abs(a_) - (SLIT_LENGTH_MM - SLIT_WIDTH_MM) / 2, 0), b_) - SLIT_WIDTH_MM / 2
+    half = (SLIT_LENGTH_MM - SLIT_WIDTH_MM) / 2
+    best = np.full(u.shape, np.inf)
+    row0 = np.floor(v / ROW_PITCH_MM)
+    for dr in (-1, 0, 1):  # long slits reach into the neighbouring cells
+        row = row0 + dr
+        shift = (row % 2) * pu / 2
+        dv = v - (row + 0.5) * ROW_PITCH_MM
+        cell = np.round((u - shift) / pu)
+        for dc in (-1, 0, 1):
+            du = u - shift - (cell + dc) * pu
+            a_ = du * np.cos(b) + dv * np.sin(b)
+            b_ = -du * np.sin(b) + dv * np.cos(b)
+            sd = np.hypot(np.maximum(np.abs(a_) - half, 0), b_) - SLIT_WIDTH_MM / 2
+            best = np.minimum(best, sd)
+    return best
+
+
+@functools.lru_cache(maxsize=8)
+def _wall_geometry(build: Build, cam: str, width: int):
+    """Per build, camera and image width: atlas rows (mm), slit/hole openness prefiltered for the pixel
+    footprint, and the material grid (v, alpha) it is sampled on."""
+    r_in = build.inner_radius_mm
+    rows = _atlas_rows(build, width)
+    alpha = (np.arange(ATLAS_COLUMNS) + 0.5) * 2 * np.pi / ATLAS_COLUMNS
+    v, a = np.meshgrid(rows, alpha, indexing="ij")
+    fw = np.broadcast_to(np.clip(_footprint(rows, build, width), 0.03, 6.0)[:, None], v.shape)
+    hand = -1.0 if cam == "cam0" else 1.0  # the two tubes are printed with mirrored handedness
+    u = (a + build.pattern_phase) * r_in
+    L = build.length_mm
     middle = (v > SOLID_END_MM) & (v < L - SOLID_END_MM)
-    strip = np.abs(np.angle(np.exp(1j * alpha))) * r_in < 3.0  # constraint strip on the inner side
+    strip = np.abs(np.angle(np.exp(1j * a))) * r_in < 3.0  # constraint strip on the inner side
+    pu = 2 * np.pi * r_in / N_SLITS_AROUND
+    sd = _slit_distance(u, v, hand, r_in)
     slit = np.where(middle & ~strip, _smooth_mask(sd, fw), 0.0)
     coverage = (SLIT_LENGTH_MM * SLIT_WIDTH_MM) / (pu * ROW_PITCH_MM)
     fade = np.clip((fw - SLIT_WIDTH_MM) / (2 * SLIT_WIDTH_MM), 0, 1)  # far away: the average, no moire
     slit = slit * (1 - fade) + np.where(middle & ~strip, coverage, 0.0) * fade
-    # solid ends: a few round holes
-    hu = 2 * np.pi * r_in / 6
+    hu = 2 * np.pi * r_in / 6  # solid ends: a few round holes
     for vc in (SOLID_END_MM / 2, L - SOLID_END_MM / 2):
         hd = np.hypot(np.mod(u + hu / 2 * (vc > L / 2), hu) - hu / 2, v - vc) - 1.5
         slit = np.maximum(slit, _smooth_mask(hd, fw))
+    slit = np.where(v < 0, 0.0, slit)
+    return rows, v, a, fw, slit
+
+
+def _digit_mask(digit: str, size_px: int = 48) -> np.ndarray:
+    """A hand-painted digit as a float mask (PIL's built-in font, scaled up)."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    im = Image.new("L", (16, 16), 0)
+    ImageDraw.Draw(im).text((4, 2), digit, fill=255, font=ImageFont.load_default())
+    return np.asarray(im.resize((size_px, size_px), Image.BILINEAR), np.float32) / 255
+
+
+def _socket_albedo(x: np.ndarray, y: np.ndarray, cam: str, look: Look) -> np.ndarray:
+    """Albedo of the socket top at (x, y) mm in the socket's own (turning) frame."""
+    r = np.hypot(x, y)
+    alb = np.full(r.shape, 0.10)
+    alb[(r > 3.5) & (r < 5.5)] = 0.2  # boss around the socket's shaft
+    alb[(np.abs(y) < 0.9) & (x > 5.5) & (x < 9.5)] = 0.025  # slot: shows the socket's rotation
+    for sy in (-7.0, 7.0):
+        alb[np.hypot(x, y - sy) < 1.3] = 0.02  # screw holes
+    ring = np.abs(np.hypot(x + 6.5, y) - 1.6) < 0.45  # white paint ring around a hole, as on the rig
+    alb[ring] = 0.75
+    alb[np.hypot(x + 6.5, y) < 1.1] = 0.02
+    digit = _digit_mask("1" if cam == "cam0" else "2")  # the sockets are numbered in white paint
+    n = digit.shape[0]
+    gx = np.clip(((x - 0.5) / 5.0 + 0.5) * n, 0, n - 1).astype(int)  # a 5 mm digit beside the slot
+    gy = np.clip(((y + 6.0) / 5.0 + 0.5) * n, 0, n - 1).astype(int)
+    inside = (np.abs(x - 0.5) < 2.5) & (np.abs(y + 6.0) < 2.5)
+    alb = np.where(inside, np.maximum(alb, 0.75 * digit[n - 1 - gy, gx]), alb)
+    if look.marker:
+        alb[r < 6.5] = 0.9  # white cardboard disc (covers the shaft, not the digit or the ring)
+    return alb * (1 - 0.3 * look.wear) + 0.05 * look.wear
+
+
+def material_atlas(build: Build, cam: str, width: int, look: Look):
+    """(rows mm, complex64 texture (R, C)): real part = LED-lit albedo (wall or socket), imaginary part =
+    room light leaking in (through slits, the glowing thin resin, a little onto the base)."""
+    rows, v, a, fw, slit = _wall_geometry(build, cam, width)
     rng = np.random.default_rng(look.dirt_seed)
     dirt = np.zeros_like(v)
     for _ in range(4 if look.wear > 0.02 else 0):  # blotchy dirt: a few random plane waves on the unrolled tube
         k = rng.integers(1, 6)
         fv = rng.uniform(0.03, 0.15)
-        dirt += np.cos(k * alpha + 2 * np.pi * fv * v + rng.uniform(0, 2 * np.pi))
+        dirt += np.cos(k * a + 2 * np.pi * fv * v + rng.uniform(0, 2 * np.pi))
     dirt = np.clip(dirt / 3, 0, 1) ** 2
     albedo = 0.02 + 0.02 * look.wear + 0.05 * look.wear * dirt
     albedo = albedo * (1 + 0.12 * np.cos(2 * np.pi * v / 0.5) * (1 - np.clip(fw / 0.4, 0, 1)))  # print layers
     slit = slit * (1 - 0.45 * look.wear * (0.5 + dirt))  # dirt and debris clog the slits
-    return slit, albedo
+    near_tip = np.exp(-np.clip(build.length_mm - v, 0, None) / 10.0)
+    ripple = 1 + 0.35 * np.cos(6 * (a - 0.3)) * near_tip  # six LEDs around the lens
+    wall = albedo * (1 - slit) * ripple
+    leak = slit + 0.015 * (1 - slit)  # the thin resin glows a little in room light
+    r = np.maximum(build.inner_radius_mm + v, 0.0)
+    base = v < 0
+    sock = _socket_albedo(r[base] * np.cos(a[base]), r[base] * np.sin(a[base]), cam, look)
+    wall[base] = sock
+    leak[base] = 0.01
+    return rows, (wall + 1j * leak).astype(np.complex64)
+
+
+# ------------------------------------------------------------------------------------ rendering
+def upsample(m: np.ndarray, f: int) -> np.ndarray:
+    """(C, h, w) -> (C, h f, w f): pixel-centre aligned bilinear upsampling by an integer factor, edges
+    clamped. Columns first on the small map, then whole rows (contiguous, the cheap direction)."""
+    if f == 1:
+        return m
+    c, h, w = m.shape
+    pad = np.concatenate([m[:, :, :1], m, m[:, :, -1:]], axis=2)
+    cols = np.empty((c, h, w, f), np.float32)
+    for a in range(f):
+        pos = (a + 0.5) / f - 0.5
+        lo, wt = (0, pos + 1) if pos < 0 else (1, pos)
+        cols[..., a] = pad[:, :, lo : lo + w] * np.float32(1 - wt) + pad[:, :, lo + 1 : lo + 1 + w] * np.float32(wt)
+    cols = cols.reshape(c, h, w * f)
+    pad = np.concatenate([cols[:, :1], cols, cols[:, -1:]], axis=1)
+    out = np.empty((c, h, f, w * f), np.float32)
+    for a in range(f):
+        pos = (a + 0.5) / f - 0.5
+        lo, wt = (0, pos + 1) if pos < 0 else (1, pos)
+        np.multiply(pad[:, lo : lo + h], np.float32(1 - wt), out=out[:, :, a])
+        out[:, :, a] += np.float32(wt) * pad[:, lo + 1 : lo + 1 + h]
+    return out.reshape(c, h * f, w * f)
 
 
 class CameraRenderer:
@@ -194,35 +448,24 @@ class CameraRenderer:
     def __init__(self, build: Build, cam: str, size: tuple[int, int], look: Look, seed: int = 0):
         self.build, self.cam, self.look = build, cam, look
         self.width, self.height = w, h = size
-        maps = hit_maps(build, cam, w, h)
-        mh, mw = maps.shape[2:]
-        n_lv = len(BEND_LEVELS_DEG)
-        self.wall = np.empty((n_lv, h * w), np.float32)  # LED-lit wall radiance per level
-        self.leak = np.empty((n_lv, h * w), np.float32)  # ambient leak through the slits per level
-        self.base_idx, self.base_uv, self.base_light = [], [], []
-        f = (w / 2) / np.radians(HFOV_DEG / 2)
+        self.grid = view_grid(build, w, h)
+        self.f_div = _divisor(w, h)
+        self.lw, self.lh = w // self.f_div, h // self.f_div
+        side = self.grid.shape[-1]
+        xs = (np.arange(self.lw) + 0.5) * self.f_div - w / 2
+        ys = (np.arange(self.lh) + 0.5) * self.f_div - h / 2
+        self._px, self._py = (a.astype(np.float32).ravel() for a in np.meshgrid(xs, ys))
+        self._side = side
+        sc = (np.arange(side) + 0.5 - side / 2) * self.f_div
+        sx, sy = np.meshgrid(sc, sc)
+        self._rays = _camera_rays(sx, sy, _focal(w), build).T.astype(np.float32)  # (3, side^2), as traced
+        self.rows, atlas = material_atlas(build, cam, w, look)
+        self._atlas = atlas.ravel()
+        self._n_rows = len(self.rows)
+        f = _focal(w)
         yy, xx = np.mgrid[0:h, 0:w]
         r = np.hypot(xx + 0.5 - w / 2, yy + 0.5 - h / 2) / f
-        vignette = (np.cos(np.clip(r, 0, 1.45)) ** 2).ravel()
-        pix_angle = 1.0 / f
-        for i, bend in enumerate(BEND_LEVELS_DEG):
-            full = _upsample(maps[i], h, w).reshape(8, -1)
-            is_base, v, ca, sa, dist, ci, bu, bv = full
-            alpha = np.arctan2(sa, ca)
-            _, _, twist = shape(bend, build)
-            fw = np.clip(dist * pix_angle / np.maximum(ci, 0.15), 0.12, 6.0)
-            slit, albedo = _wall_texture(v, alpha, fw, build, cam, float(twist), look)
-            near_tip = np.exp(-np.clip(build.length_mm - v, 0, None) / 10.0)
-            ripple = 1 + 0.35 * np.cos(6 * (alpha - 0.3)) * near_tip  # six LEDs around the lens
-            light = look.led_power * (0.25 + 0.75 * ci) / (1 + (dist / LED_D0_MM) ** 2) * vignette
-            wall_w = np.clip(1 - is_base, 0, 1)
-            self.wall[i] = (albedo * (1 - slit) * light * ripple * wall_w).astype(np.float32)
-            glow = 0.015 * (1 - slit)  # the thin resin glows a little in room light
-            self.leak[i] = ((slit + glow) * wall_w * vignette + 0.01 * is_base * vignette).astype(np.float32)
-            sel = np.flatnonzero(is_base > 0.02)
-            self.base_idx.append(sel)
-            self.base_uv.append(np.stack([bu[sel], bv[sel]]).astype(np.float32))
-            self.base_light.append((light[sel] * is_base[sel]).astype(np.float32))
+        self._vignette = (np.cos(np.clip(r, 0, 1.45)) ** 2).astype(np.float32).ravel()
         rng = np.random.default_rng(seed)
         self._noise = (rng.normal(0, look.noise, (12, 3, h * w)) * (4095 / 4)).astype(np.float32)
         self._rng = rng
@@ -231,39 +474,97 @@ class CameraRenderer:
         y = np.where(y <= 0.0031308, 12.92 * y, 1.055 * y ** (1 / 2.4) - 0.055)
         self._lut = np.round(255 * y).astype(np.uint8)
         self._lut_scale = 4095 / 4
+        self._wall_gain = (self._vignette * np.float32(self._lut_scale * look.led_power)).astype(np.float32)
         self._socket_sign = 1.0 if cam == "cam0" else -1.0  # the sockets counter-rotate
         self._buf = np.empty((3, h * w), np.float32)
 
-    def _base_albedo(self, uv: np.ndarray, socket_deg: float) -> np.ndarray:
-        a = np.radians(socket_deg) * self._socket_sign
-        u = np.cos(a) * uv[0] + np.sin(a) * uv[1]
-        v = -np.sin(a) * uv[0] + np.cos(a) * uv[1]
-        r = np.hypot(u, v)
-        alb = np.full(r.shape, 0.10, np.float32)
-        alb[(r > 3.5) & (r < 5.5)] = 0.2  # boss around the socket's shaft
-        alb[(np.abs(v) < 0.9) & (u > 5.5) & (u < 9.5)] = 0.025  # slot: shows the socket's rotation
-        for sx in (-7.0, 7.0):
-            alb[np.hypot(u, v - sx) < 1.3] = 0.02  # screw holes
-        if self.look.marker:
-            alb[r < 6.5] = 0.9  # white cardboard disc
-        return alb * (1 - 0.3 * self.look.wear) + 0.05 * self.look.wear
+    def low_res_fields(self, view) -> np.ndarray:
+        """(4, lh, lw) fields v, cos, sin (of the material angle, before the socket turn) and light."""
+        th_out, th_in, psi = float(view[0]), float(view[1]), float(view[2])
+        g = np.radians(GRID_DEG)
+        fi = np.interp(th_out, g, np.arange(len(g)))
+        fj = np.interp(th_in, g, np.arange(len(g)))
+        i0, j0 = min(int(fi), len(g) - 2), min(int(fj), len(g) - 2)
+        wi, wj = fi - i0, fj - j0
+        block = self.grid[i0 : i0 + 2, j0 : j0 + 2].reshape(4, 5, -1)
+        weights = np.array([(1 - wi) * (1 - wj), (1 - wi) * wj, wi * (1 - wj), wi * wj], np.float32)
+        # a pixel shows the base where most of the weight says so (the edge moves smoothly between nodes);
+        # its coordinates blend only the nodes that agree, so a base point never mixes with a wall point
+        on_base = block[:, 4]
+        base = np.tensordot(weights, on_base, 1) > 0.5
+        agree = weights[:, None] * (on_base == base[None])
+        m = np.einsum("kn,kcn->cn", agree, block[:, :4]) / np.maximum(agree.sum(0), 1e-6)
+        # turn the in-plane view to the bending direction: the image turns by -psi (camera y is -y)
+        c, s = np.cos(psi), np.sin(psi)
+        xr = c * self._px - s * self._py
+        yr = s * self._px + c * self._py
+        side = self._side
+        gx = np.clip(xr / self.f_div + side / 2 - 0.5, 0, side - 1.001)
+        gy = np.clip(yr / self.f_div + side / 2 - 0.5, 0, side - 1.001)
+        x0, y0 = gx.astype(np.int32), gy.astype(np.int32)
+        ax, ay = (gx - x0).astype(np.float32), (gy - y0).astype(np.float32)
+        flat = np.concatenate([m, base[None].astype(np.float32), self._rays])
+        i00 = y0 * side + x0
+        out = (flat[:, i00] * ((1 - ax) * (1 - ay)) + flat[:, i00 + 1] * (ax * (1 - ay))
+               + flat[:, i00 + side] * ((1 - ax) * ay) + flat[:, i00 + side + 1] * (ax * ay))
+        v, ca, sa, light = out[:4]
+        on_base = out[4] > 0.5
+        if on_base.any():
+            v, ca, sa, light = self._base_exact(th_out, th_in, out[5:, on_base], on_base, v, ca, sa, light)
+        # the angle around the tube in the material: plus the bending direction and the twist between
+        # the point and the camera (outer segment over its part, then the inner segment)
+        L, half = self.build.length_mm, self.build.length_mm / N_SEGMENTS
+        tw_out, tw_in = float(view[3]), float(view[4])
+        vv = np.clip(v, 0, L)
+        twist = np.where(vv > half, tw_out * (L - vv) / half, tw_out + tw_in * (half - vv) / half)
+        turn = psi + twist
+        ct, st = np.cos(turn), np.sin(turn)
+        return np.stack([v, ca * ct - sa * st, sa * ct + ca * st, light]).reshape(4, self.lh, self.lw)
 
-    def render(self, bend_deg: float, socket_deg: float, *, flicker: float = 1.0, flash: float = 0.0) -> np.ndarray:
-        """One RGB uint8 frame for the given bend (deg), socket angle (deg), flicker factor and flash fraction."""
+    def _base_exact(self, th_out, th_in, rays, on_base, v, ca, sa, light):
+        """Where the grid says a pixel sees the base, intersect its ray with the base plane for this very
+        shape: the far end moves continuously with the bend instead of jumping between grid nodes."""
+        basis, p0 = _camera_pose(_Centreline(in_plane_strains(th_out, th_in, self.build), self.build), self.build)
+        d = basis @ (rays / np.linalg.norm(rays, axis=0))
+        t = -p0[2] / np.minimum(d[2], -1e-6)
+        x, y = p0[0] + t * d[0], p0[1] + t * d[1]
+        r = np.maximum(np.hypot(x, y), 1e-6)
+        v, ca, sa, light = v.copy(), ca.copy(), sa.copy(), light.copy()
+        v[on_base] = np.minimum(r - self.build.inner_radius_mm, -1e-3)
+        ca[on_base], sa[on_base] = x / r, y / r
+        light[on_base] = (0.25 + 0.75 * np.abs(d[2])) / (1 + (t / LED_D0_MM) ** 2)
+        return v, ca, sa, light
+
+    def render(self, view, socket_deg: float, *, flicker: float = 1.0, flash: float = 0.0) -> np.ndarray:
+        """One RGB uint8 frame for a view (``view_from_strains``), the socket angle (deg), flicker
+        factor and flash fraction."""
         h, w = self.height, self.width
-        pos = np.interp(bend_deg, BEND_LEVELS_DEG, np.arange(len(BEND_LEVELS_DEG)))
-        i0 = min(int(pos), len(BEND_LEVELS_DEG) - 2)
-        f1 = float(pos - i0)
-        wall = self.wall[i0] * (1 - f1) + self.wall[i0 + 1] * f1
-        leak = self.leak[i0] * (1 - f1) + self.leak[i0 + 1] * f1
-        for i, wt in ((i0, 1 - f1), (i0 + 1, f1)):
-            if wt > 0 and len(self.base_idx[i]):
-                wall[self.base_idx[i]] += wt * self.base_light[i] * self._base_albedo(self.base_uv[i], socket_deg)
+        low = self.low_res_fields(view)
+        v = low[0]
+        base = v < 0
+        # the socket turns with the servo (counter-rotating sockets); base angles turn with it
+        a = np.radians(socket_deg) * self._socket_sign
+        ca, sa = low[1], low[2]
+        low[1] = np.where(base, ca * np.cos(a) + sa * np.sin(a), ca)
+        low[2] = np.where(base, sa * np.cos(a) - ca * np.sin(a), sa)
+        low[0] = np.interp(v, self.rows, np.arange(self._n_rows, dtype=np.float32))
+        full = upsample(low, self.f_div).reshape(4, -1)
+        col = np.arctan2(full[2], full[1])
+        col *= np.float32(ATLAS_COLUMNS / (2 * np.pi))
+        col += np.float32(ATLAS_COLUMNS)  # positive, so truncation is floor; the mask wraps (2^k columns)
+        col = col.astype(np.int32) & (ATLAS_COLUMNS - 1)
+        row = (full[0] + np.float32(0.5)).astype(np.int32)
+        np.clip(row, 0, self._n_rows - 1, out=row)
+        row *= ATLAS_COLUMNS
+        row += col
+        tex = self._atlas[row]
         look = self.look
         k = np.float32(self._lut_scale)
+        wall = tex.real * full[3]
+        wall *= self._wall_gain
+        leak = tex.imag * self._vignette
         amb = np.asarray(look.ambient_rgb, np.float32) * np.float32(k * (look.ambient * flicker * 0.2 + flash * 2.0))
         buf = self._buf  # planar (3, h*w): contiguous per-channel passes are much faster than HxWx3
-        wall *= k
         if flash > 0:
             wall += np.float32(flash * 0.9 * k)  # the flood light also shines through the thin wall
         for c in range(3):
@@ -273,6 +574,12 @@ class CameraRenderer:
         np.clip(buf, 0, 4095, out=buf)
         planes = self._lut[buf.astype(np.uint16)]
         return np.stack([planes[0], planes[1], planes[2]], axis=-1).reshape(h, w, 3)
+
+    def render_rest(self, bend_deg: float, socket_deg: float, **kw) -> np.ndarray:
+        """A frame of the unloaded finger bent by ``bend_deg`` (total)."""
+        from .shape import rest_strains
+
+        return self.render(view_from_strains(rest_strains([bend_deg], self.build), self.build)[0], socket_deg, **kw)
 
 
 def flicker_factor(t: np.ndarray, look: Look) -> np.ndarray:

@@ -10,6 +10,7 @@ import numpy as np
 from ..errors import TipsenseError
 from ..fsutil import atomic_dir
 from .kinematics import draw_build
+from .loads import CONDITIONS
 from .recorder import FPS, Look, plan_session, record_session
 
 N_BUILDS = 3
@@ -40,8 +41,16 @@ def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
 
 
 def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = True, seed: int = 0,
-                   size=(480, 360), progress: bool = True) -> list[Path]:
-    """Write ``out/study.json`` and one raw session per trajectory (``out/s000`` ...); returns their paths."""
+                   size=(480, 360), progress: bool = True, conditions=CONDITIONS) -> list[Path]:
+    """Write ``out/study.json`` and one raw session per trajectory (``out/s000`` ...); returns their paths.
+
+    Take i is recorded under ``conditions[i % len(conditions)]`` (free, contact, payload, push), so
+    every condition gets its share of takes and of builds.
+    """
+    conditions = tuple(conditions)
+    bad = [c for c in conditions if c not in CONDITIONS]
+    if bad or not conditions:
+        raise TipsenseError(f"conditions {conditions}: each must be one of {', '.join(CONDITIONS)}")
     out = Path(out)
     w, h = size
     if w % 2 or h % 2 or w < 16 or h < 16:
@@ -62,7 +71,7 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
         k = i // n_builds
         wear = float(max_wear[b] * k / max(1, per_build[b] - 1) * 0.95 + rng.uniform(0, 0.05))
         look = draw_look(rng, wear=wear, marker=marker)
-        plan = plan_session(name, seconds, wear, look, rng)
+        plan = plan_session(name, seconds, wear, look, rng, conditions[i % len(conditions)], builds[b])
         plans.append((plan, builds[b], rng))
         total_frames += 2 * int((plan.end_s - plan.cam_start_s) * FPS)
 
@@ -76,7 +85,8 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
             "created_by": "tipsense simulate",
             "seed": seed,
             "size": {"width": w, "height": h},
-            "sessions": [{"name": p.name, "build": b.name, "marker": marker} for p, b, _ in plans],
+            "sessions": [{"name": p.name, "build": b.name, "marker": marker, "condition": p.scenario.condition}
+                         for p, b, _ in plans],
         }
         (tmp / "study.json").write_text(json.dumps(study, indent=2) + "\n", encoding="utf-8")
     return [out / n for n in names]
