@@ -218,6 +218,8 @@ def test_prepare_infers_the_unit_of_a_simulated_unitless_export(sim_session, tmp
     b = pd.read_parquet(tmp_path / "ref" / "frames.parquet")
     np.testing.assert_allclose(a[["x", "y", "z"]].to_numpy(), b[["x", "y", "z"]].to_numpy(), atol=1e-6)
     assert (a["condition"] == "").all()  # session.json names no condition
+    cols = list(a.columns)
+    assert cols[cols.index("servo_deg") + 1] == "condition"
 
 
 def test_units_contradicting_the_file_row_is_an_error(sim_session, tmp_path):
