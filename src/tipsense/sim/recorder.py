@@ -183,7 +183,7 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
          **{f"base_{k}": np.full(n_m, v) for k, v in zip(("x", "y", "z"), base_p)},
          **{f"base_{k}": np.full(n_m, v) for k, v in zip(("qx", "qy", "qz", "qw"), base_q)},
          "tip_tracked": tracked["tip"].astype(int), "base_tracked": tracked["base"].astype(int),
-         **_load_columns(plan.scenario, strains_m, force_m, point_m, contact_m)}
+         "bend_deg": bm, **_load_columns(plan.scenario, strains_m, force_m, point_m, contact_m)}
     ).to_csv(folder / "truth" / "mocap.csv", index=False, float_format="%.9g")
 
     # --- servo log (host clock, ~50 Hz with scheduling jitter)
