@@ -22,7 +22,7 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import InputError, OutputExistsError, TipsenseError, warn
-from ..fsutil import atomic_dir
+from ..fsutil import atomic_dir, open_npy_memmap
 from ..io.units import UNIT_NAMES
 from ..io.video import RAW_SUFFIXES
 from ..preprocess import RESIZE_NAME, resize_frame
@@ -460,7 +460,6 @@ def prepare_dataset(
     ``size`` is the cache's (width, height); ``threads`` the decoder threads (None: automatic);
     ``units`` ("mm", "cm", "m") the Motive exports' length unit, beating session.json and the file.
     """
-    from numpy.lib.format import open_memmap
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -491,7 +490,7 @@ def prepare_dataset(
     with atomic_dir(out) as tmp:
         (tmp / "meta").mkdir()
         (tmp / "cache").mkdir()
-        images = open_memmap(tmp / "cache" / "images.npy", mode="w+", dtype=np.uint8, shape=(total, h, w, 3))
+        images = open_npy_memmap(tmp / "cache" / "images.npy", np.uint8, (total, h, w, 3))  # full disk: ENOSPC, not SIGBUS
         cursor = 0
         with bar:
             task = bar.add_task("", total=total)
