@@ -183,10 +183,13 @@ def test_session_json_units_and_flag_precedence(real_session, tmp_path):
 # --- prepare on simulated exports -------------------------------------------------------------
 
 
-def _sim_copy(sim_session: Path, dst: Path, *, strip_units: bool) -> tuple[Path, str]:
+def _sim_copy(sim_session: Path, dst: Path, *, strip_units: bool, condition: str | None = None) -> tuple[Path, str]:
     shutil.copytree(sim_session, dst, ignore=shutil.ignore_patterns("truth", "cam1.mp4"))
     cfg = json.loads((dst / "session.json").read_text())
     cfg["cameras"] = {"cam0": cfg["cameras"]["cam0"]}
+    cfg.pop("condition", None)
+    if condition is not None:
+        cfg["condition"] = condition
     (dst / "session.json").write_text(json.dumps(cfg))
     lines = (dst / "mocap.csv").read_text().splitlines(keepends=True)
     cells = lines[0].rstrip("\r\n").split(",")
@@ -199,7 +202,7 @@ def _sim_copy(sim_session: Path, dst: Path, *, strip_units: bool) -> tuple[Path,
 
 
 def test_prepare_infers_the_unit_of_a_simulated_unitless_export(sim_session, tmp_path, capsys):
-    with_row, units = _sim_copy(sim_session, tmp_path / "with_row", strip_units=False)
+    with_row, units = _sim_copy(sim_session, tmp_path / "with_row", strip_units=False, condition="contact")
     without, _ = _sim_copy(sim_session, tmp_path / "s000", strip_units=True)
     assert "Length Units" not in (without / "mocap.csv").read_text().splitlines()[0]
     res = prepare(without, tmp_path / "ds")
@@ -217,7 +220,8 @@ def test_prepare_infers_the_unit_of_a_simulated_unitless_export(sim_session, tmp
     a = pd.read_parquet(tmp_path / "ds" / "frames.parquet")
     b = pd.read_parquet(tmp_path / "ref" / "frames.parquet")
     np.testing.assert_allclose(a[["x", "y", "z"]].to_numpy(), b[["x", "y", "z"]].to_numpy(), atol=1e-6)
-    assert (a["condition"] == "").all()  # session.json names no condition
+    # The condition column: session.json's word, or "" when it names none; after servo_deg.
+    assert (a["condition"] == "").all() and (b["condition"] == "contact").all()
     cols = list(a.columns)
     assert cols[cols.index("servo_deg") + 1] == "condition"
 
