@@ -23,12 +23,9 @@ TIPSENSE = str(Path(sys.executable).parent / "tipsense")
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory) -> Path:
-    """One real simulated session (2 s, 160x120)."""
-    from tipsense.sim.study import simulate_study
-
-    out = tmp_path_factory.mktemp("sim") / "study"
-    return simulate_study(out, trajectories=1, seconds=2.0, seed=4, size=(160, 120), progress=False)[0]
+def session(tiny_study) -> Path:
+    """One real simulated session (conftest's study, shared with the other tests; never modified)."""
+    return tiny_study / "s000"
 
 
 @pytest.fixture(scope="module")

@@ -54,6 +54,18 @@ def dataset(tmp_path_factory) -> Path:
     return write_synthetic_dataset(tmp_path_factory.mktemp("d") / "ds", trajectories=5, frames=30)
 
 
+def test_sigterm_during_prepare_leaves_nothing(tiny_study, tmp_path):
+    p = start(["prepare", str(tiny_study / "s000"), "--out", str(tmp_path / "ds"), "--no-progress"])
+    # The frame cache is the first file of the temporary dataset; decoding into it takes a while.
+    wait_for(p, lambda: list(tmp_path.glob(".ds.*.tmp/cache/images.npy")), "the frame cache")
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 143, err
+    assert err.strip().splitlines()[-1] == "error: terminated (SIGTERM); unfinished output removed"
+    assert "Traceback" not in err
+    assert not (tmp_path / "ds").exists() and leftovers(tmp_path) == []
+
+
 def test_sigterm_during_train_leaves_nothing(dataset, tmp_path):
     p = start(["train", str(dataset), "--out", str(tmp_path / "run"), "--epochs", "500", *TRAIN])
     # split.json is written into the temporary run folder before the first epoch.
