@@ -5,6 +5,7 @@ Capture Start Time, recorded by prepare as sessions.<id>.start_time)."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from synthetic_dataset import write_synthetic_dataset
@@ -87,3 +88,27 @@ def test_every_real_sample_start_time_parses(motive_samples):
     for f in sorted(motive_samples.glob("*.csv")):
         meta = read_motive(f).meta
         assert parse_motive_start_time(meta.get("capture_start_time")) is not None, f.name
+
+
+def test_prepare_records_start_times_and_the_time_split_follows_them(tiny_study, tmp_path):
+    """The whole path: each take's Motive Capture Start Time -> meta/info.json -> the split order;
+    a session.json "recorded" time, where a lab gives one, wins over the export's."""
+    from tipsense.io.motive import read_motive
+    from tipsense.prepare.build import prepare_dataset
+
+    sessions = tmp_path / "study"
+    shutil.copytree(tiny_study, sessions)
+    sj = sessions / "s001" / "session.json"
+    sj.write_text(json.dumps({**json.loads(sj.read_text()), "recorded": "2001-01-01T08:00:00"}))
+    out = tmp_path / "ds"
+    prepare_dataset([sessions], out, size=(32, 32), progress=False)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    motive = {sid: parse_motive_start_time(read_motive(sessions / sid / "mocap.csv").meta["capture_start_time"])
+              for sid in ("s000", "s002")}
+    assert info["sessions"]["s001"]["start_time"] == "2001-01-01T08:00:00"
+    for sid, t in motive.items():
+        assert info["sessions"][sid]["start_time"] == t.isoformat()
+    expected = sorted(["s000", "s002"], key=lambda s: motive[s])
+    s = D.make_split(D.open_dataset(out), "time")
+    assert (s["train"], s["val"], s["test"]) == (["s001"], expected[:1], expected[1:])
+    assert s["order"] == {"by": "start_time"}
