@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from tipsense.preprocess import RESIZE_NAME
+from tipsense.preprocess import LUMA_NAME, RESIZE_NAME, luma_small
 
 
 def draw(x: float, y: float, z: float, *, size: tuple[int, int], gain: float, tint: np.ndarray) -> np.ndarray:
@@ -42,12 +42,15 @@ def write_synthetic_dataset(
     seed: int = 0,
     invalid_every: int = 13,
     servo: bool = True,
+    luma_size: tuple[int, int] | None = None,
 ) -> Path:
+    """``luma_size`` (width, height) also writes TipNet's cache/luma.npy: each frame drawn at 4x
+    that size and reduced as prepare reduces camera frames."""
     rng = np.random.default_rng(seed)
     out = Path(out)
     (out / "meta").mkdir(parents=True)
     (out / "cache").mkdir()
-    rows, images = [], []
+    rows, images, lumas = [], [], []
     ids = [f"s{i:03d}" for i in range(trajectories)]
     for tid in ids:
         phase, freq = rng.uniform(0, 2 * np.pi), rng.uniform(0.3, 0.8)
@@ -60,8 +63,11 @@ def write_synthetic_dataset(
                 y = 4 * np.cos(2 * np.pi * 0.5 * freq * t + phase)
                 z = 100 + 9 * np.cos(2 * np.pi * freq * t + 2 * phase)
                 valid = (k % invalid_every) != invalid_every - 1
-                images.append(draw(x, y, z, size=size, gain=gain, tint=tint) if cam == "cam0"
-                              else draw(-x, y, z, size=size, gain=gain, tint=tint[::-1]))
+                sign, tt = (1, tint) if cam == "cam0" else (-1, tint[::-1])
+                images.append(draw(sign * x, y, z, size=size, gain=gain, tint=tt))
+                if luma_size is not None:
+                    big = draw(sign * x, y, z, size=(4 * luma_size[0], 4 * luma_size[1]), gain=gain, tint=tt)
+                    lumas.append(luma_small(big, luma_size))
                 row = dict(trajectory=tid, session=tid, camera=cam, frame_index=k, t=t, x=x, y=y, z=z,
                            qx=0.0, qy=0.0, qz=0.0, qw=1.0, valid=valid,
                            invalid_reason="" if valid else "gap", cache_index=len(rows))
@@ -75,6 +81,8 @@ def write_synthetic_dataset(
     df["cache_index"] = np.arange(len(df))
     df.to_parquet(out / "frames.parquet", index=False)
     np.save(out / "cache" / "images.npy", cache)
+    if luma_size is not None:
+        np.save(out / "cache" / "luma.npy", np.stack(lumas)[order])
     n_valid = int(df["valid"].sum())
     info = {
         "schema": "tipsense.dataset/1",
@@ -83,6 +91,8 @@ def write_synthetic_dataset(
         "cameras": list(cameras),
         "image_size": {"width": size[0], "height": size[1], "resize": RESIZE_NAME},
         "source_size": {"width": size[0], "height": size[1]},
+        **({"luma_size": {"width": luma_size[0], "height": luma_size[1], "factor": 4, "resize": LUMA_NAME}}
+           if luma_size is not None else {}),
         "units": {"position": "mm", "time": "s", "servo": "deg"},
         "frames": {"total": len(df), "valid": n_valid, "invalid": {"gap": len(df) - n_valid, "flash": 0, "outside": 0}},
         "trajectories": ids,

@@ -24,8 +24,8 @@ from .. import __version__
 from ..errors import InputError, OutputExistsError, TipsenseError, warn
 from ..fsutil import atomic_dir, open_npy_memmap
 from ..io.units import UNIT_NAMES
-from ..io.video import RAW_SUFFIXES
-from ..preprocess import RESIZE_NAME, resize_frame
+from ..io.video import RAW_SUFFIXES, open_video
+from ..preprocess import LUMA_FACTOR, LUMA_NAME, RESIZE_NAME, luma_size, luma_small, resize_frame
 from . import clean, sync
 
 SCHEMA = "tipsense.dataset/1"
@@ -188,7 +188,9 @@ class Stream:
     exposure_s: float
 
 
-def _decode(src, images, start: int, expected: int, size, progress_cb, threads) -> Stream:
+def _decode(src, images, luma, start: int, expected: int, size, progress_cb, threads) -> Stream:
+    """Decode one camera once: the colour cache at ``size`` (the seed's networks), the luma cache
+    ``luma`` (TipNet's input), and what sync needs (timestamps, mean levels, thumbnails)."""
     from ..io.video import open_video
 
     v = open_video(src.video, src.pts, threads=threads)
@@ -198,12 +200,15 @@ def _decode(src, images, start: int, expected: int, size, progress_cb, threads) 
     levels = np.empty(expected)
     thumbs = None
     n = 0
-    for i, t, rgb in v:
+    lsize = (luma.shape[2], luma.shape[1])
+    for i, t, frame in v.frames(fmt=None):
+        rgb = frame.to_ndarray(format="rgb24")
         if i >= expected:
             raise InputError(src.video, f"video holds more frames than its header says ({expected})", frame=i)
         if rgb.shape[:2] != (h, w):
             raise InputError(src.video, f"frame size changes to {rgb.shape[1]}x{rgb.shape[0]}", frame=i)
         images[start + i] = resize_frame(rgb, size)
+        luma[start + i] = luma_small(frame, lsize)
         g = rgb[::stride, ::stride].mean(axis=2, dtype=np.float32)
         if thumbs is None:
             thumbs = np.empty((expected, *g.shape), dtype=np.float32)
@@ -227,8 +232,15 @@ def _decode(src, images, start: int, expected: int, size, progress_cb, threads) 
 # Sync
 
 
-def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offset: float | None) -> dict:
-    """Clock offset per session: flash edges in both streams, then the pose/image refinement."""
+def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offset: float | None,
+          min_confidence: float = sync.DEFAULT_MIN_CONFIDENCE) -> dict:
+    """Clock offset per session: the flash found in the cameras and in the mocap on their own,
+    checked to be one event, then the pose/image refinement inside what its edges allow.
+
+    Refuses to guess: a flash missing from a stream, two candidates of similar strength (below
+    ``min_confidence``) or streams that disagree stop with an InputError naming the take, what
+    each stream holds and the --offset hint. A given ``offset`` skips all of it.
+    """
     mfile = str(ls.session.mocap_file)
     t_m = ls.tip["t"].to_numpy()
     tip_untracked = ~np.isfinite(ls.tip[["x", "y", "z"]].to_numpy()).all(axis=1)
@@ -239,11 +251,13 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
     errors = []
     for cam, st in streams.items():
         try:
-            cam_flash[cam] = sync.find_camera_flash(st.levels, st.t, st.thumbs, st.exposure_s, where=str(ls.session.cameras[cam].video))
+            cam_flash[cam] = sync.find_camera_flash(st.levels, st.t, st.thumbs, st.exposure_s, where=str(ls.session.cameras[cam].video),
+                                                    min_ratio=sync.ratio_for_confidence(min_confidence))
         except InputError as e:
             errors.append(e)
     try:
-        mocap_flash = sync.find_mocap_flash(t_m, tip_untracked, base_untracked, where=mfile)
+        mocap_flash = sync.find_mocap_flash(t_m, tip_untracked, base_untracked, where=mfile,
+                                            min_ratio=sync.ratio_for_confidence(min_confidence))
     except InputError as e:
         errors.append(e)
     result: dict = {
@@ -262,7 +276,22 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
         result.update(mocap_to_host_s=float(offset), method="given", confidence=1.0)
         return result, lit
     if errors:
-        raise errors[0]
+        raise _sync_refusal(ls, errors[0], cam_flash, mocap_flash, min_confidence)
+    period = float(np.median([1.0 / st.fps for st in streams.values()]))
+    problems = sync.flash_disagreements(
+        cam_flash, mocap_flash,
+        video_span_s=(min(float(st.t[0]) for st in streams.values()), max(float(st.t[-1]) for st in streams.values())),
+        mocap_span_s=(float(t_m[0]), float(t_m[-1])),
+        frame_period_s=period, mocap_period_s=1.0 / rate,
+    )
+    if problems:
+        raise InputError(
+            mfile,
+            f"take {ls.id}: the cameras' flash and the mocap's blackout are not the same event: {'; '.join(problems)}. "
+            f"Found {sync.describe_flash(cam_flash, mocap_flash)}. {sync.OFFSET_HINT}",
+        )
+    confidence = sync.identification_confidence(list(cam_flash.values()), mocap_flash)
+    result.update(confidence=confidence, min_confidence=float(min_confidence))
     # Both cameras share the host clock and see the same flash; the mocap brackets both edges.
     off_lo, off_hi, edges = sync.flash_offset_bounds(list(cam_flash.values()), mocap_flash)
     flash_offset = 0.5 * (off_lo + off_hi)
@@ -272,8 +301,9 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
     result["camera_flash_method"] = {c: f.method for c, f in cam_flash.items()}
     half = 0.5 * (off_hi - off_lo)
     # Refine only inside what both flash edges allow (plus camera timestamp jitter): the image
-    # refinement is biased by a few ms (images are not a function of the tip pose alone), so it
-    # may choose within the flash window but never overrule it.
+    # refinement is biased by a few ms (images are not a function of the tip pose alone, and the
+    # codec's skipped blocks make them lag), so it may choose within the flash window but never
+    # overrule it.
     window = half + 0.001
     feats, times = [], []
     for cam, st in streams.items():
@@ -285,8 +315,6 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
         feats.append(sync.image_features(st.thumbs[usable]))
         times.append(st.t[usable])
     ref = sync.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
-    ratio = min(f.drop_ratio for f in cam_flash.values())
-    flash_conf = float(1.0 - 1.0 / ratio) if np.isfinite(ratio) else 1.0
     if ref is not None and ref.sharpness > 0.02:
         ref.offset_s = float(np.clip(ref.offset_s, off_lo, off_hi))
         result.update(
@@ -295,18 +323,40 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
             refine_shift_s=ref.offset_s - flash_offset,
             refine_sharpness=ref.sharpness,
             refine_frames=ref.n_frames,
-            confidence=flash_conf * float(ref.sharpness / (1.0 + ref.sharpness)),
+            uncertainty_s=half,
         )
     else:
-        # Too little motion to refine: the flash estimate stands, good to about +-half a period.
+        # Too little motion to refine: the flash estimate stands, good to +-half its window.
         result.update(
             mocap_to_host_s=flash_offset,
             method="flash",
             refine_sharpness=None if ref is None else ref.sharpness,
             uncertainty_s=half,
-            confidence=flash_conf * 0.5,
         )
     return result, lit
+
+
+def _sync_refusal(ls: LoadedSession, err: InputError, cam_flash, mocap_flash, min_confidence: float) -> InputError:
+    """The finder's error, said for the take: what each stream holds, and what the user can do."""
+    msg = err.message.replace(sync.OFFSET_HINT, "").strip().rstrip(".")
+    hint = sync.OFFSET_HINT
+    if "ambiguous" in msg:
+        hint += f", or accept the stronger candidate with --min-sync-confidence below {min_confidence:g}"
+    found = sync.describe_flash(cam_flash, mocap_flash)
+    return InputError(err.path, f"take {ls.id}: {msg}. Found {found}. {hint}", line=err.line, column=err.column, frame=err.frame)
+
+
+def _truth_error_ms(ls: LoadedSession, offset_s: float) -> float | None:
+    """The offset's error against the simulator's truth/ (ms), for the report only: the sync
+    itself never reads truth/ (a real session has none)."""
+    path = Path(ls.session.path) / "truth" / "truth.json"
+    if not path.is_file():
+        return None
+    try:
+        true = float(json.loads(path.read_text(encoding="utf-8"))["mocap_to_host_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # not a simulator's truth file; nothing to compare with
+    return 1000.0 * (offset_s - true)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -378,6 +428,36 @@ def _labels(ls, st: Stream, segments, t_m, sync_res, blackout, lit) -> pd.DataFr
     df["invalid_reason"] = reason.astype(str)
     df["cache_index"] = np.arange(st.t.size, dtype=np.int64) + st.cache_start
     return df
+
+
+# Take health: below these a take is suspicious (a warning, recorded in info.json).
+MIN_VALID_FRACTION = 0.5
+MIN_OVERLAP_FRACTION = 0.8
+
+
+def _take_health(ls: LoadedSession, streams: dict[str, Stream], frames: list[pd.DataFrame], t_m: np.ndarray,
+                 offset_s: float) -> list[str]:
+    """Warnings for a take that prepared but looks wrong; a take with no valid frame is an error
+    (it would add nothing but a silent hole to the dataset)."""
+    total = sum(len(f) for f in frames)
+    valid = int(sum(int(f["valid"].sum()) for f in frames))
+    if valid == 0:
+        why = pd.concat(frames)["invalid_reason"].value_counts().to_dict()
+        raise InputError(ls.session.mocap_file, f"take {ls.id}: no valid frames out of {total} "
+                         f"({', '.join(f'{k} {v}' for k, v in why.items())}); check the clock offset and the mocap")
+    out = []
+    if valid < MIN_VALID_FRACTION * total:
+        out.append(f"only {valid} of {total} frames valid ({100 * valid / total:.0f} % < {100 * MIN_VALID_FRACTION:.0f} %)")
+    v0 = min(float(st.t[0]) for st in streams.values())
+    v1 = max(float(st.t[-1]) for st in streams.values())
+    m0, m1 = float(t_m[0]) + offset_s, float(t_m[-1]) + offset_s
+    overlap = max(0.0, min(v1, m1) - max(v0, m0)) / max(v1 - v0, 1e-9)
+    if overlap < MIN_OVERLAP_FRACTION:
+        out.append(f"video and mocap overlap for {100 * overlap:.0f} % of the video only "
+                   f"(video {v0:.2f}-{v1:.2f} s, mocap {m0:.2f}-{m1:.2f} s on the host clock)")
+    for w in out:
+        warn(f"take {ls.id}: {w}")
+    return out
 
 
 def _blackout_interval(t_m: np.ndarray, run) -> tuple[float, float] | None:
@@ -453,12 +533,14 @@ def prepare_dataset(
     progress: bool = True,
     threads: int | None = None,
     units: str | None = None,
+    min_sync_confidence: float = sync.DEFAULT_MIN_CONFIDENCE,
 ) -> dict:
     """Raw sessions (or study folders) -> one dataset folder at ``out``; returns the summary.
 
     ``offset`` (s, t_host = t_mocap + offset) replaces flash sync for every session;
     ``size`` is the cache's (width, height); ``threads`` the decoder threads (None: automatic);
-    ``units`` ("mm", "cm", "m") the Motive exports' length unit, beating session.json and the file.
+    ``units`` ("mm", "cm", "m") the Motive exports' length unit, beating session.json and the file;
+    ``min_sync_confidence`` (0..1) how clearly the flash must stand out in each stream.
     """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
@@ -491,6 +573,12 @@ def prepare_dataset(
         (tmp / "meta").mkdir()
         (tmp / "cache").mkdir()
         images = open_npy_memmap(tmp / "cache" / "images.npy", np.uint8, (total, h, w, 3))  # full disk: ENOSPC, not SIGBUS
+        # One luma cache size for the whole dataset, from the first camera's source size (swscale
+        # brings any other source size to it).
+        first_src = next(iter(loaded[0].cams.values()))[0]
+        with open_video(first_src.video, first_src.pts) as v0:
+            lw, lh = luma_size(v0.width, v0.height)
+        luma = open_npy_memmap(tmp / "cache" / "luma.npy", np.uint8, (total, lh, lw))
         cursor = 0
         with bar:
             task = bar.add_task("", total=total)
@@ -498,7 +586,7 @@ def prepare_dataset(
                 bar.update(task, description=ls.id)
                 streams = {}
                 for cam, (src, n) in ls.cams.items():
-                    st = _decode(src, images, cursor, n, (w, h), lambda k: bar.advance(task, k), threads)
+                    st = _decode(src, images, luma, cursor, n, (w, h), lambda k: bar.advance(task, k), threads)
                     st.camera = cam
                     streams[cam] = st
                     cursor += n
@@ -506,7 +594,8 @@ def prepare_dataset(
                     fps_all.append(st.fps)
                 tip_B, q_B, base_pose, filled = _tip_in_base(ls)
                 t_m = ls.tip["t"].to_numpy()
-                sres, lit = _sync(ls, streams, tip_B, offset)
+                sres, lit = _sync(ls, streams, tip_B, offset, min_sync_confidence)
+                sres["truth_error_ms"] = _truth_error_ms(ls, sres["mocap_to_host_s"])
                 segments = clean.smooth_segments(t_m, tip_B, q_B)
                 run = None
                 if sres.get("mocap_blackout_s") is not None:
@@ -524,6 +613,7 @@ def prepare_dataset(
                     first = cam == sorted(streams)[0]
                     _write_csv(tdir / (f"{ls.id}.csv" if first else f"{ls.id}_{cam}.csv"), df)
                 tables.extend(frames)
+                take_warnings = _take_health(ls, streams, frames, t_m, sres["mocap_to_host_s"])
                 counts = pd.concat(frames)["invalid_reason"].value_counts().to_dict()
                 info_sessions[ls.id] = {
                     "path": str(Path(ls.session.path).resolve()),
@@ -548,9 +638,11 @@ def prepare_dataset(
                     "frames": {"total": int(sum(len(f) for f in frames)), "valid": int(sum(f["valid"].sum() for f in frames)), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
                     "finger": ls.session.finger,
                     "start_time": _recording_start(ls),  # ISO 8601 or None: the time split's order
+                    "warnings": take_warnings,
                 }
         images.flush()
-        del images
+        luma.flush()
+        del images, luma
         table = pd.concat(tables, ignore_index=True)
         if not any(ls.servo is not None for ls in loaded) and "servo_deg" in table:
             table = table.drop(columns="servo_deg")
@@ -572,6 +664,7 @@ def prepare_dataset(
             "fps": float(np.median(fps_all)),
             "cameras": sorted({c for ls in loaded for c in ls.cams}),
             "image_size": {"width": w, "height": h, "resize": RESIZE_NAME},
+            "luma_size": {"width": lw, "height": lh, "factor": LUMA_FACTOR, "resize": LUMA_NAME},
             "source_size": {"width": src_size[0], "height": src_size[1]},
             "units": {"position": "mm", "time": "s", "servo": "deg"},
             "frames": {"total": int(len(table)), "valid": int(table["valid"].sum()), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
@@ -581,6 +674,8 @@ def prepare_dataset(
                 "smoothing": {"kind": "gaussian", "kernel": 2 * clean.SMOOTH_RADIUS + 1, "sigma": clean.SMOOTH_SIGMA},
                 "subsample": clean.SUBSAMPLE,
                 "label_tolerance_s": clean.SUBSAMPLE / (2.0 * float(np.median([s["sync"]["mocap_rate_hz"] for s in info_sessions.values()]))),
+                # The bar each flash had to clear (None: --offset given, no flash sync).
+                "min_sync_confidence": None if offset is not None else float(min_sync_confidence),
                 "fill": "single missing samples: linear (position), SLERP (orientation)",
             },
             "fingerprint": fingerprint,
@@ -612,7 +707,9 @@ def _summary(out: Path, info: dict) -> dict:
                 "mocap_to_host_s": s["sync"]["mocap_to_host_s"],
                 "method": s["sync"]["method"],
                 "confidence": s["sync"]["confidence"],
+                "truth_error_ms": s["sync"].get("truth_error_ms"),
                 "frames": s["frames"],
+                "warnings": s.get("warnings", []),
             }
             for sid, s in info["sessions"].items()
         },
