@@ -202,6 +202,15 @@ def test_pts_encodings_and_line_endings_parse_the_same(tmp_path, encoding, newli
     np.testing.assert_array_equal(read_pts_file(f), np.array([float(v) for v in lines[1:]]) / 1000.0)
 
 
+@pytest.mark.parametrize("text", ["1_000", "infinity", "\u0661\u0662", "0x10", "1e400"])
+def test_pts_line_must_be_a_plain_decimal(tmp_path, text):
+    # float() takes all of these; a pts line is "1234.567" and nothing else.
+    f = tmp_path / "cam0.pts"
+    f.write_text("# timecode format v2\n0.000\n" + text + "\n", encoding="utf-8")
+    with pytest.raises(InputError, match=r"cam0\.pts:3: not a (finite )?timestamp"):
+        read_pts_file(f)
+
+
 @FUZZ
 @given(data=st.data(), encoding=st.sampled_from(ENCODINGS), newline=st.sampled_from(NEWLINES))
 def test_damaged_pts_parses_or_gives_input_error(tmp_path, data, encoding, newline):

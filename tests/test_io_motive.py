@@ -433,6 +433,29 @@ def test_unknown_units(motive_samples, tmp_path):
         read_motive(bad(tmp_path, motive_samples, edit))
 
 
+def test_header_that_lost_a_position_column(motive_samples, tmp_path):
+    # Found by tests/test_fuzz_readers.py: a blank Type cell drops the column from its body, which
+    # then had no x and failed later (KeyError) in inspect and prepare.
+    def edit(ls):
+        cells = ls[2].split(",")
+        cells[6] = ""  # Right Hand, Position X
+        ls[2] = ",".join(cells)
+
+    with pytest.raises(InputError, match=r"bad\.csv:7:3: Rigid Body 'Right Hand' has no Position X column"):
+        read_motive(bad(tmp_path, motive_samples, edit))
+
+
+def test_quaternion_export_without_w(motive_samples, tmp_path):
+    def edit(ls):  # the metadata still says Quaternion
+        for i in range(2, len(ls)):
+            cells = ls[i].split(",")
+            del cells[5]  # Right Hand, Rotation W
+            ls[i] = ",".join(cells)
+
+    with pytest.raises(InputError, match=r"bad\.csv:7:3: Rotation Type is Quaternion but the rotation has no W column"):
+        read_motive(bad(tmp_path, motive_samples, edit))
+
+
 def test_input_never_modified(motive_samples):
     before = (motive_samples / TD).read_bytes()
     read_motive(motive_samples / TD)
