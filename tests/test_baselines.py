@@ -1,13 +1,17 @@
-"""Baselines: mean, servo and werner on the same split as training."""
+"""Baselines: mean, servo, servo-history and werner on the same split as training."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 from synthetic_dataset import write_synthetic_dataset
 
 from tipsense import data as D
-from tipsense.baselines import evaluate_baseline, fit_predict, grid_features
+from tipsense.baselines import evaluate_baseline, fit_predict, grid_features, servo_history_features
 from tipsense.errors import InputError
 
 
@@ -41,7 +45,59 @@ def test_grid_features_shape_and_centroid():
     np.testing.assert_allclose(grid_features(img // 2), f, atol=1e-5)  # lighting gain does not matter
 
 
-def test_servo_needs_servo_column(tmp_path):
+@pytest.mark.parametrize("method", ["servo", "servo-history"])
+def test_servo_baselines_need_servo_column(tmp_path, method):
     p = write_synthetic_dataset(tmp_path / "d", trajectories=3, frames=8, servo=False)
-    with pytest.raises(InputError, match="servo_deg"):
-        evaluate_baseline("servo", p)
+    with pytest.raises(InputError, match="servo_deg") as err:
+        evaluate_baseline(method, p)
+    assert str(p) in str(err.value)
+
+
+def test_cli_servo_history_without_servo_log_is_one_line(tmp_path):
+    p = write_synthetic_dataset(tmp_path / "d", trajectories=3, frames=8, servo=False)
+    cli = Path(sys.executable).with_name("tipsense")
+    r = subprocess.run([str(cli), "baseline", str(p), "--method", "servo-history", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and r.stdout == ""
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert str(p) in r.stderr and "servo_deg" in r.stderr
+
+
+def test_servo_history_features_are_causal():
+    t = np.arange(300) / 30.0
+    servo = 90 + 60 * np.sin(2 * np.pi * 0.3 * t)
+    moved = servo.copy()
+    moved[200:] += 25.0  # the future changes from frame 200 on
+    before, after = servo_history_features(t, servo), servo_history_features(t, moved)
+    np.testing.assert_array_equal(before[:200], after[:200])
+    assert not np.allclose(before[200:], after[200:])
+    # irregular sampling (a dropped frame) keeps the features finite and the row count
+    keep = np.ones(300, bool)
+    keep[100:103] = False
+    assert np.isfinite(servo_history_features(t[keep], servo[keep])).all()
+
+
+@pytest.fixture(scope="module")
+def free_study_dataset(tmp_path_factory):
+    """Four free-motion takes of the digital twin (servo lag, hysteresis and creep), prepared as a
+    user would; tiny images, since the servo baselines never look at them."""
+    from tipsense.prepare.build import prepare_dataset
+    from tipsense.sim.study import simulate_study
+
+    root = tmp_path_factory.mktemp("twin")
+    simulate_study(root / "study", trajectories=4, seconds=12.0, seed=3, size=(32, 24), progress=False,
+                   conditions=("free",))
+    prepare_dataset([root / "study"], root / "ds", size=(16, 16), progress=False, threads=1)
+    return root / "ds"
+
+
+def test_servo_history_beats_the_servo_lookup_on_the_twin(free_study_dataset):
+    # Three takes to learn from, one unseen take to judge on.
+    split = {"schema": D.SPLIT_SCHEMA, "kind": "trajectory", "seed": 0, "camera": "cam0",
+             "train": ["s000", "s001", "s002"], "val": [], "test": ["s003"]}
+    r = {m: evaluate_baseline(m, free_study_dataset, split=split) for m in ("mean", "servo", "servo-history")}
+    assert r["servo-history"]["n_frames"] == r["servo"]["n_frames"] > 200
+    assert r["servo"]["mse_sum_mm2"] < 0.5 * r["mean"]["mse_sum_mm2"]
+    # The lookup cannot tell loading from unloading or a lagging finger from a settled one.
+    assert r["servo-history"]["mse_sum_mm2"] < 0.7 * r["servo"]["mse_sum_mm2"]
+    assert r["servo-history"]["euclid_mm"]["mean"] < r["servo"]["euclid_mm"]["mean"]

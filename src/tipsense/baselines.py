@@ -144,15 +144,18 @@ def _fit_predict_servo_history(ds: D.Dataset, train_rows: np.ndarray, test_rows:
     out = np.empty((len(test_rows), 3))
     # A tree step on a few thousand rows is too small to share: on a busy 2-core machine OpenMP
     # threads made one fit 13 s instead of 0.5 s.
+    # Leaves of about 4% of the training frames (at most 80) keep the trees from memorising the
+    # few builds of a small study; chosen on the validation takes of two simulated studies.
+    leaf = int(np.clip(len(train_rows) // 25, 5, 80))
     with threadpool_limits(1):
         for k in range(3):  # one regressor per axis
-            reg = HistGradientBoostingRegressor(**SERVO_HISTORY_TREES, random_state=seed)
+            reg = HistGradientBoostingRegressor(**SERVO_HISTORY_TREES, min_samples_leaf=leaf, random_state=seed)
             out[:, k] = reg.fit(xf, y[:, k]).predict(xt)
     return out
 
 
-SERVO_HISTORY_TREES = dict(max_iter=300, learning_rate=0.05, max_leaf_nodes=15, min_samples_leaf=40,
-                           l2_regularization=1.0, early_stopping=False)
+SERVO_HISTORY_TREES = dict(max_iter=300, learning_rate=0.05, max_leaf_nodes=15, l2_regularization=1.0,
+                           early_stopping=False)
 
 
 def fit_predict(method: str, ds: D.Dataset, train_rows: np.ndarray, test_rows: np.ndarray, *, seed: int = 0) -> np.ndarray:
