@@ -73,20 +73,90 @@ def make_model_folder(
     return run
 
 
-_TRAINED: dict[str, Path] = {}
+_PREPARED: dict[str, Path] = {}
+_TRAINED: dict[tuple[str, str], Path] = {}
+
+
+def prepared_dataset(tmp_path_factory, study: Path) -> Path:
+    """The tiny study through `prepare` (colour cache at 64x64, luma cache 40x30), once per process."""
+    key = str(study)
+    if key not in _PREPARED:
+        from tipsense.prepare.build import prepare_dataset
+
+        root = tmp_path_factory.mktemp("prepared")
+        prepare_dataset([study], root / "dataset", size=INPUT, progress=False, threads=1)
+        _PREPARED[key] = root / "dataset"
+    return _PREPARED[key]
 
 
 def trained_run(tmp_path_factory, study: Path) -> Path:
     """A model trained for a few epochs on the tiny simulated study (prepared at 64x64), made once
     per test process and shared by the deployment tests that need a model that has learned."""
-    key = str(study)
+    key = (str(study), "simplecnnmini")
     if key not in _TRAINED:
-        from tipsense.prepare.build import prepare_dataset
         from tipsense.train import train
 
         root = tmp_path_factory.mktemp("trained")
-        prepare_dataset([study], root / "dataset", size=INPUT, progress=False, threads=1)
-        train(root / "dataset", root / "run", model="simplecnnmini", split="frame", jitter=0.0, epochs=8,
-              seed=0, device="cpu", progress=False)
+        train(prepared_dataset(tmp_path_factory, study), root / "run", model="simplecnnmini", split="frame",
+              jitter=0.0, epochs=8, seed=0, device="cpu", progress=False)
         _TRAINED[key] = root / "run"
     return _TRAINED[key]
+
+
+def trained_tipnet(tmp_path_factory, study: Path) -> Path:
+    """TipNet (both cameras, the servo angle, GRU, orientation) trained on the tiny study's one
+    training take with the trajectory split (test take s001, never seen), once per process: about
+    10 s on one core, enough to track the bend far better than the training mean does."""
+    key = (str(study), "tipnet")
+    if key not in _TRAINED:
+        from tipsense.train import train
+
+        root = tmp_path_factory.mktemp("trained_tipnet")
+        train(prepared_dataset(tmp_path_factory, study), root / "run", model="tipnet", split="trajectory",
+              epochs=TIPNET_EPOCHS, seed=0, device="cpu", progress=False)
+        _TRAINED[key] = root / "run"
+    return _TRAINED[key]
+
+
+# ------------------------------------------------------------------------------------ TipNet
+TIPNET_INPUT = (40, 30)  # luma of a 160x120 camera reduced by 4, as prepare caches it
+TIPNET_EPOCHS = 30
+
+
+def luma_clip(path: Path, size: tuple[int, int] = TIPNET_INPUT) -> np.ndarray:
+    """(n, h, w) uint8: the clip's decoded frames through TipNet's preprocessing (swscale area grey)."""
+    from tipsense.preprocess import luma_small
+
+    with av.open(str(path)) as c:
+        return np.stack([luma_small(f, size) for f in c.decode(video=0)])
+
+
+def make_tipnet_folder(run: Path, luma: np.ndarray, *, cameras: tuple[str, ...] = ("cam0", "cam1"), servo: bool = True,
+                       temporal: str = "gru", orientation: bool = True, seed: int = 0) -> Path:
+    """A real TipNet model folder as ``train_seq.fit`` writes it: fixed-seed weights, image statistics
+    of ``luma`` ((n, h, w) uint8 grey frames), servo statistics of a 0..80 degree sweep."""
+    from tipsense.preprocess import LUMA_NAME
+
+    run.mkdir(parents=True, exist_ok=True)
+    h, w = luma.shape[1:]
+    arch = {"cameras": len(cameras), "servo": servo, "temporal": temporal, "orientation": orientation}
+    torch.manual_seed(seed)
+    net = build_model("tipnet", input_size=(w, h), **arch)
+    px = luma.astype(np.float64) / 255.0
+    stats = {"image_mean": float(px.mean()), "image_std": float(px.std()), "target_mean": [5.0, 0.0, 95.0],
+             "target_std": [12.0, 0.5, 6.0], "servo_mean": 40.0, "servo_std": 23.0}
+    net.set_statistics(**stats)
+    meta = {
+        "architecture": "tipnet",
+        "arch": arch,
+        "input": {"width": w, "height": h, "camera": cameras[0], "cameras": list(cameras), "format": "gray",
+                  "resize": LUMA_NAME, "factor": 4},
+        "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},
+        "servo": {"used": servo, "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
+        "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": stats["target_mean"], "std": stats["target_std"],
+                    "orientation": "rotation matrix from 6D (Gram-Schmidt)" if orientation else None},
+        "state": {"size": net.hidden, "temporal": temporal},
+        "config": {"model": "tipnet", "seed": seed, "note": "random weights for deployment tests"},
+    }
+    save_model(run, net.eval(), meta)
+    return run

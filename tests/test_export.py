@@ -1,5 +1,7 @@
 """ONNX export: a checked opset-13 graph with a static input, its metadata stating how to feed it,
-and ONNX Runtime equal to PyTorch within 1e-3 mm on simulator frames decoded from its H.264 video."""
+and ONNX Runtime equal to PyTorch within 1e-3 mm on simulator frames decoded from its H.264 video.
+TipNet: one live step with explicit state, equal to PyTorch and to evaluation over a whole test take
+run frame by frame."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import shutil
 import numpy as np
 import onnx
 import pytest
-from deploy_helpers import INPUT, decode_clip, make_model_folder
+from deploy_helpers import INPUT, TIPNET_INPUT, decode_clip, luma_clip, make_model_folder, make_tipnet_folder
 from typer.testing import CliRunner
 
 from tipsense.cli import app
@@ -107,3 +109,127 @@ def test_loading_foreign_or_broken_onnx_is_a_clear_error(onnx_file, tmp_path):
         TipEstimator.load(foreign)
     with pytest.raises(TipsenseError, match="onnxruntime"):
         TipEstimator.load(onnx_file, backend="torch")
+
+
+# ------------------------------------------------------------------------------------ TipNet
+
+
+@pytest.fixture(scope="module")
+def tipnet_luma(tiny_study):
+    return np.concatenate([luma_clip(tiny_study / "s000" / f"{c}.mp4") for c in ("cam0", "cam1")])[::4]
+
+
+def _io(proto):
+    def dims(v):
+        return [d.dim_value if d.dim_param == "" else d.dim_param for d in v.type.tensor_type.shape.dim]
+
+    return ({i.name: (i.type.tensor_type.elem_type, dims(i)) for i in proto.graph.input},
+            {o.name: (o.type.tensor_type.elem_type, dims(o)) for o in proto.graph.output})
+
+
+def test_tipnet_graph_is_one_static_step_with_explicit_state(tipnet_luma, tmp_path):
+    u8, f32 = onnx.TensorProto.UINT8, onnx.TensorProto.FLOAT
+    w, h = TIPNET_INPUT
+    run = make_tipnet_folder(tmp_path / "tipnet", tipnet_luma)
+    proto = onnx.load(str(export_onnx(run, tmp_path / "t.onnx")))
+    onnx.checker.check_model(proto, full_check=True)
+    assert [o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")] == [OPSET]
+    ins, outs = _io(proto)
+    assert list(ins) == ["frames", "servo_deg", "state_in", "valid"]  # the order TipNet.step takes them
+    assert ins == {"frames": (u8, [1, 2, h, w]), "servo_deg": (f32, [1, 1]), "state_in": (f32, [1, 64]), "valid": (f32, [1])}
+    assert outs == {"position_mm": (f32, [1, 3]), "rotation": (f32, [1, 3, 3]), "state_out": (f32, [1, 64])}
+    assert not {n.op_type for n in proto.graph.node} & {"Loop", "If", "Scan", "NonZero", "GRU"}  # one step, no control flow
+    props = {p.key: p.value for p in proto.metadata_props}
+    assert props["tipsense.cameras"] == "cam0,cam1" and props["tipsense.input_format"] == "gray"
+    assert (props["tipsense.input_width"], props["tipsense.input_height"]) == (str(w), str(h))
+    assert props["tipsense.servo_used"] == "true" and props["tipsense.state_size"] == "64"
+    assert props["tipsense.input_dtype"] == "uint8" and props["tipsense.resize"] == "swscale-area-gray"
+    assert json.loads(props["tipsense.model_json"])["arch"]["cameras"] == 2
+
+    # Vision only, one camera: no servo input; --float-input (TensorRT < 8.5): float32 frames.
+    solo = make_tipnet_folder(tmp_path / "solo", tipnet_luma, cameras=("cam0",), servo=False)
+    proto = onnx.load(str(export_onnx(solo, tmp_path / "solo.onnx", float_input=True)))
+    ins, _ = _io(proto)
+    assert ins == {"frames": (f32, [1, 1, h, w]), "state_in": (f32, [1, 64]), "valid": (f32, [1])}
+    assert {p.key: p.value for p in proto.metadata_props}["tipsense.servo_used"] == "false"
+
+
+def test_tipnet_float_input_graph_gives_the_uint8_graphs_numbers(tipnet_luma, tmp_path, tiny_study):
+    run = make_tipnet_folder(tmp_path / "tipnet", tipnet_luma)
+    import av
+
+    with av.open(str(tiny_study / "s001" / "cam0.mp4")) as c0, av.open(str(tiny_study / "s001" / "cam1.mp4")) as c1:
+        pairs = list(zip(c0.decode(video=0), c1.decode(video=0)))[:40:3]
+    servo = np.linspace(0.0, 60.0, len(pairs))
+    got = {}
+    for name, path in (("u8", export_onnx(run, tmp_path / "u8.onnx")),
+                       ("f32", export_onnx(run, tmp_path / "f32.onnx", float_input=True))):
+        with TipEstimator.load(path, threads=1) as est:
+            got[name] = np.array([np.r_[e.xyz, e.quat] for e in (est.estimate(p, servo_deg=s) for p, s in zip(pairs, servo))])
+    np.testing.assert_allclose(got["f32"], got["u8"], atol=1e-5, rtol=0)
+    assert np.ptp(got["u8"][:, :3], axis=0).max() > 1e-3  # the frames and angles really differ in output
+
+
+@pytest.mark.slow
+def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_test_take(tmp_path_factory, tiny_study, tmp_path):
+    """Every frame of the unseen test take, in order, the state carried: ONNX Runtime within 1e-3 mm
+    (and 1e-4 in the quaternion) of PyTorch, and the estimator on decoded frames equal to what
+    evaluation computes from the dataset's cache."""
+    import av
+    import pandas as pd
+    import torch
+    from deploy_helpers import prepared_dataset, trained_tipnet
+    from scipy.spatial.transform import Rotation
+
+    from tipsense.models import load_model
+    from tipsense.sequences import open_sequences
+    from tipsense.train_seq import _servo, predict_take
+
+    run = trained_tipnet(tmp_path_factory, tiny_study)
+    onnx_file = export_onnx(run, tmp_path / "tipnet.onnx")
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    (take_id,) = json.loads((run / "split.json").read_text())["test"]
+    seq = open_sequences(dataset, ("cam0", "cam1"))
+    take = seq.takes[take_id]
+    model, _ = load_model(run)
+    want_pos, want_rot = predict_take(model, seq, take, torch.device("cpu"))
+
+    table = pd.read_parquet(dataset / "frames.parquet")
+    frame_of_row = dict(zip(table["cache_index"], zip(table["camera"], table["frame_index"])))
+    decoded = {}
+    for cam in ("cam0", "cam1"):
+        with av.open(str(tiny_study / take_id / f"{cam}.mp4")) as c:
+            decoded[cam] = list(c.decode(video=0))
+    servo = _servo(take)
+    got = {"torch": [], "onnxruntime": []}
+    with TipEstimator.load(run, backend="torch") as pt, TipEstimator.load(onnx_file, threads=1) as rt:
+        for k, rows in enumerate(take.luma_index):
+            pair = tuple(decoded[cam][i] for cam, i in (frame_of_row[r] for r in rows))
+            for est in (pt, rt):
+                e = est.estimate(pair, servo_deg=float(servo[k]), valid=bool(take.ok[k]))
+                got[est.backend].append(np.r_[e.xyz, e.quat])
+    pt_out, rt_out = np.array(got["torch"]), np.array(got["onnxruntime"])
+    assert len(pt_out) == len(take.t) > 150 and (~take.ok).sum() > 5  # a whole take, its flash included
+    np.testing.assert_allclose(rt_out[:, :3], pt_out[:, :3], atol=1e-3, rtol=0)
+    np.testing.assert_allclose(rt_out[:, 3:], pt_out[:, 3:], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(pt_out[:, :3], want_pos, atol=1e-4, rtol=0)
+    angle = (Rotation.from_quat(pt_out[:, 3:]) * Rotation.from_matrix(want_rot).inv()).magnitude()
+    assert np.degrees(angle).max() < 0.01
+    assert np.ptp(pt_out[:, 0]) > 5.0  # the model follows the bend, so the comparison means something
+
+
+def test_cli_exports_tipnet_and_refuses_float_input_for_simplecnn(tipnet_luma, run, tmp_path):
+    tip = make_tipnet_folder(tmp_path / "tipnet", tipnet_luma)
+    r = CliRunner().invoke(app, ["export", str(tip), "--onnx", str(tmp_path / "t.onnx")])
+    assert r.exit_code == 0, r.output
+    assert "frames: uint8 [1, 2, 30, 40]" in r.output and "state_out" in r.output and "servo_deg" in r.output
+    r = CliRunner().invoke(app, ["export", str(run), "--onnx", str(tmp_path / "s.onnx"), "--float-input"])
+    assert r.exit_code != 0 and "--float-input applies to TipNet" in r.output
+    assert not (tmp_path / "s.onnx").exists()
+    # model.json parts that disagree: one line naming the file, no output.
+    meta = json.loads((tip / "model.json").read_text())
+    meta["input"]["cameras"] = ["cam0"]
+    (tip / "model.json").write_text(json.dumps(meta))
+    r = CliRunner().invoke(app, ["export", str(tip), "--onnx", str(tmp_path / "bad.onnx")])
+    assert r.exit_code != 0 and "model.json" in r.output and "cameras" in r.output
+    assert not (tmp_path / "bad.onnx").exists()

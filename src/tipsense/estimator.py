@@ -1,12 +1,22 @@
-"""The real-time API: load a model once, hand it decoded camera frames, get tip positions in mm.
+"""The real-time API: load a model once, hand it decoded camera frames, get the tip pose.
 
-    with TipEstimator.load("runs/r1") as est:          # or "finger.onnx"
-        e = est.estimate(frame)                        # uint8 HxWx3 RGB, any size
-        print(e.x, e.y, e.z, e.latency_ms)
+    with TipEstimator.load("runs/tipnet") as est:                 # or "finger.onnx"
+        e = est.estimate((frame_cam0, frame_cam1), servo_deg=41.5)
+        print(e.x, e.y, e.z, e.quat, e.latency_ms)
+        est.reset()                                               # a new stream: clear the state
 
-A frame is resized with ``tipsense.preprocess.resize_frame`` to the model's input size and scaled
-with ``to_unit_float`` + ``normalize`` from the model's own metadata — the functions the dataset
-cache and training use — so the estimator's output equals evaluation's on the same frames.
+TipNet (the default, a sequence model) reads one frame per camera it was trained with, plus the
+servo angle when it used one, and keeps its recent-past state between calls. A frame is the
+decoder's ``av.VideoFrame`` (fast path: its luma plane is area-reduced by swscale, no RGB
+conversion, exactly as ``prepare`` built the training cache) or a numpy uint8 array (RGB HxWx3, or
+grey HxW; RGB is converted to luma first, which is slower and not bit-identical to the decoder's
+luma). Position comes in mm, the orientation as a quaternion (qx, qy, qz, qw).
+
+The seed's networks (SimpleCNN family) read one RGB frame: it is resized with
+``tipsense.preprocess.resize_frame`` and scaled with ``to_unit_float`` + ``normalize`` from the
+model's own metadata — the functions the dataset cache and training use — so the estimator's
+output equals evaluation's on the same frames.
+
 Backends: ``torch`` (default for a model folder) and ``onnxruntime`` (default for ``.onnx``; from
 a model folder the graph is exported in memory, exactly as ``tipsense export`` writes it).
 """
@@ -21,11 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import av
 import numpy as np
 
 from .errors import InputError, TipsenseError
-from .postprocess import Chain
-from .preprocess import check_frame, normalize, resize_frame, to_unit_float
+from .postprocess import Chain, quaternion_from_matrix
+from .preprocess import check_frame, luma_small, normalize, resize_frame, to_unit_float
 
 BACKENDS = ("torch", "onnxruntime")
 
@@ -36,7 +47,7 @@ warnings.filterwarnings("ignore", message="The given NumPy array is not writable
 
 @dataclass(frozen=True)
 class Estimate:
-    """One frame's tip position (mm, frame B) and what it cost (ms, wall clock)."""
+    """One frame's tip pose (mm and a unit quaternion, frame B) and what it cost (ms, wall clock)."""
 
     x: float
     y: float
@@ -44,10 +55,22 @@ class Estimate:
     latency_ms: float  # the whole estimate() call: check, resize, normalise, network, post-processing
     preprocess_ms: float = math.nan
     inference_ms: float = math.nan
+    # Orientation, for models that estimate it (None otherwise).
+    qx: float | None = None
+    qy: float | None = None
+    qz: float | None = None
+    qw: float | None = None
+    # False when the frame did not update a sequence model's state (caller's valid=False).
+    valid: bool = True
 
     @property
     def xyz(self) -> np.ndarray:
         return np.array([self.x, self.y, self.z])
+
+    @property
+    def quat(self) -> np.ndarray | None:
+        """(qx, qy, qz, qw), or None for a position-only model."""
+        return None if self.qw is None else np.array([self.qx, self.qy, self.qz, self.qw])
 
 
 class _TorchBackend:
@@ -80,28 +103,33 @@ class _TorchBackend:
         self.model = None
 
 
+def _ort_session(model: bytes | str, threads: int | None, device: str):
+    """An ONNX Runtime session, sequential, one inter-op thread and ``threads`` intra-op threads."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.inter_op_num_threads = 1
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    providers = ["CPUExecutionProvider"]
+    if device.startswith("cuda"):
+        if "CUDAExecutionProvider" not in ort.get_available_providers():
+            raise TipsenseError("onnxruntime here has no CUDAExecutionProvider; use --device cpu")
+        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    try:
+        return ort.InferenceSession(model, sess_options=opts, providers=providers)
+    except Exception as e:  # ORT raises its own Fail/InvalidGraph types
+        where = model if isinstance(model, str) else None
+        raise InputError(where, f"onnxruntime cannot load the model: {e}") from None
+
+
 class _OrtBackend:
     name = "onnxruntime"
 
     def __init__(self, model: bytes | str, threads: int | None, device: str):
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.inter_op_num_threads = 1
-        if threads:
-            opts.intra_op_num_threads = int(threads)
-        providers = ["CPUExecutionProvider"]
-        if device.startswith("cuda"):
-            if "CUDAExecutionProvider" not in ort.get_available_providers():
-                raise TipsenseError("onnxruntime here has no CUDAExecutionProvider; use --device cpu")
-            providers = ["CUDAExecutionProvider", "CPUExecutionProvider"]
-        try:
-            self.session = ort.InferenceSession(model, sess_options=opts, providers=providers)
-        except Exception as e:  # ORT raises its own Fail/InvalidGraph types
-            where = model if isinstance(model, str) else None
-            raise InputError(where, f"onnxruntime cannot load the model: {e}") from None
+        self.session = _ort_session(model, threads, device)
         self.input_name = self.session.get_inputs()[0].name
         self.batch = self.session.get_inputs()[0].shape[0]
 
@@ -118,10 +146,84 @@ class _OrtBackend:
         self.session = None
 
 
+# ---------------------------------------------------------------- sequence models (TipNet)
+# One live step: frames (1, cameras, H, W) uint8 (+ servo) + state -> position, rotation, state.
+# Each backend keeps the state in its own type between calls (a tensor, an array), so no
+# conversion sits on the per-frame path.
+
+
+class _TorchStep:
+    name = "torch"
+
+    def __init__(self, model, io_: dict[str, Any], device: str):
+        import torch
+
+        self.torch = torch
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.state_size = io_["state_size"]
+        self._valid = {True: torch.ones(1, device=self.device), False: torch.zeros(1, device=self.device)}
+
+    def initial_state(self):
+        return self.torch.zeros(1, self.state_size, device=self.device)
+
+    def step(self, frames: np.ndarray, servo: float | None, state, valid: bool):
+        torch = self.torch
+        with torch.inference_mode():
+            x = torch.from_numpy(frames).to(self.device)
+            sv = None if servo is None else torch.tensor([[servo]], dtype=torch.float32, device=self.device)
+            pos, rot, h = self.model.step(x, sv, state, self._valid[valid])
+        return pos[0].cpu().numpy().astype(np.float64), rot[0].cpu().numpy(), h
+
+    def close(self) -> None:
+        self.model = None
+
+
+class _OrtStep:
+    name = "onnxruntime"
+
+    def __init__(self, model: bytes | str, io_: dict[str, Any], threads: int | None, device: str):
+        from .export import FRAMES_NAME, OUTPUT_NAME, ROTATION_NAME, SERVO_NAME, STATE_IN_NAME, STATE_OUT_NAME, VALID_NAME
+
+        self.session = _ort_session(model, threads, device)
+        inputs = self.session.get_inputs()
+        expected = [FRAMES_NAME] + ([SERVO_NAME] if io_["servo"] else []) + [STATE_IN_NAME, VALID_NAME]
+        if [i.name for i in inputs] != expected:
+            where = model if isinstance(model, str) else None
+            raise InputError(where, f"graph inputs are {[i.name for i in inputs]}, its metadata says {expected}")
+        self.names = (FRAMES_NAME, SERVO_NAME, STATE_IN_NAME, VALID_NAME)
+        self.outputs = [OUTPUT_NAME, ROTATION_NAME, STATE_OUT_NAME]
+        self.float_frames = inputs[0].type == "tensor(float)"  # exported with --float-input
+        self.state_size = io_["state_size"]
+        self._servo = np.zeros((1, 1), np.float32)
+        self._valid = {True: np.ones(1, np.float32), False: np.zeros(1, np.float32)}
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros((1, self.state_size), np.float32)
+
+    def step(self, frames: np.ndarray, servo: float | None, state: np.ndarray, valid: bool):
+        f_name, s_name, h_name, v_name = self.names
+        feed = {f_name: frames.astype(np.float32) if self.float_frames else frames, h_name: state,
+                v_name: self._valid[valid]}
+        if servo is not None:
+            self._servo[0, 0] = servo
+            feed[s_name] = self._servo
+        pos, rot, h = self.session.run(self.outputs, feed)
+        return pos[0].astype(np.float64), rot[0], h
+
+    def close(self) -> None:
+        self.session = None
+
+
 class TipEstimator:
-    """Frames in, tip positions out. Build with :meth:`load`; use as a context manager or call close()."""
+    """Frames in, tip poses out. Build with :meth:`load`; use as a context manager or call close().
+
+    For a sequence model (TipNet) the estimator holds the recent-past state: one instance per
+    stream, :meth:`reset` between streams."""
 
     def __init__(self, backend, meta: dict[str, Any], *, source: Path, postprocess: Iterable[Callable] = ()):
+        from .export import is_sequence_meta, sequence_io
+
         self._backend = backend
         self.meta = meta
         self.source = source
@@ -130,6 +232,16 @@ class TipEstimator:
         self.input_size = (int(inp["width"]), int(inp["height"]))
         self.camera = inp.get("camera", "cam0")
         self.names = list(meta["targets"]["names"])
+        self.is_sequence = is_sequence_meta(meta)
+        if self.is_sequence:
+            io_ = sequence_io(meta)
+            self.cameras: list[str] = io_["cameras"]
+            self.uses_servo: bool = io_["servo"]
+            self.has_orientation: bool = io_["orientation"]
+            self._frames = np.zeros((1, len(self.cameras), self.input_size[1], self.input_size[0]), np.uint8)
+            self._state = backend.initial_state()
+        else:
+            self.cameras, self.uses_servo, self.has_orientation = [self.camera], False, False
 
     @property
     def backend(self) -> str:
@@ -166,40 +278,71 @@ class TipEstimator:
             from .export import read_onnx_meta
 
             meta = read_onnx_meta(path)
-            impl = _OrtBackend(str(path), threads, device)
-            return cls(impl, meta, source=path, postprocess=postprocess)
+            return cls._build(path, meta, lambda io_: _OrtStep(str(path), io_, threads, device),
+                              lambda: _OrtBackend(str(path), threads, device), postprocess)
 
         from .models import load_model
 
         model, meta = load_model(path)
+        if threads is not None and backend != "onnxruntime":
+            import torch
+
+            torch.set_num_threads(int(threads))
         if backend == "onnxruntime":
             from .export import onnx_bytes
 
-            impl = _OrtBackend(onnx_bytes(model, meta), threads, device)
-        else:
-            if threads is not None:
-                import torch
+            graph = lambda: onnx_bytes(model, meta)  # noqa: E731
+            return cls._build(path, meta, lambda io_: _OrtStep(graph(), io_, threads, device),
+                              lambda: _OrtBackend(graph(), threads, device), postprocess)
+        return cls._build(path, meta, lambda io_: _TorchStep(model, io_, device),
+                          lambda: _TorchBackend(model, meta, device), postprocess)
 
-                torch.set_num_threads(int(threads))
-            impl = _TorchBackend(model, meta, device)
-        return cls(impl, meta, source=path, postprocess=postprocess)
+    @classmethod
+    def _build(cls, path: Path, meta: dict[str, Any], sequence_backend, frame_backend, postprocess) -> TipEstimator:
+        from .export import is_sequence_meta, sequence_io
+
+        if not is_sequence_meta(meta):
+            return cls(frame_backend(), meta, source=path, postprocess=postprocess)
+        try:
+            io_ = sequence_io(meta)
+        except InputError as e:  # model.json parts that disagree: name the file they came from
+            raise InputError(path if path.is_file() else path / "model.json", e.message) from None
+        return cls(sequence_backend(io_), meta, source=path, postprocess=postprocess)
 
     def _check_open(self) -> None:
         if self._backend is None:
             raise TipsenseError("this TipEstimator is closed")
 
     def _resize(self, frame: np.ndarray, index: int | None = None) -> np.ndarray:
+        if isinstance(frame, av.VideoFrame):
+            frame = frame.to_ndarray(format="rgb24")
         check_frame(frame, index=index)
         return resize_frame(frame, self.input_size)
 
-    def estimate(self, frame: np.ndarray, t: float | None = None) -> Estimate:
-        """Tip position for one decoded uint8 HxWx3 RGB frame of any size.
+    def _frame_list(self, frames) -> tuple:
+        """One frame, or one per camera in the model's camera order, as a tuple; InputError otherwise."""
+        got = tuple(frames) if isinstance(frames, (tuple, list)) else (frames,)
+        if len(got) != len(self.cameras) and all(isinstance(f, (np.ndarray, av.VideoFrame)) for f in got):
+            raise InputError(None, f"this model reads {len(self.cameras)} camera(s) ({', '.join(self.cameras)}) "
+                                   f"per estimate; got {len(got)} frame(s)")
+        return got
 
-        ``t`` (s) is the frame's capture time, used by temporal filters; wall-clock time if omitted.
+    def estimate(self, frames, t: float | None = None, *, servo_deg: float | None = None, valid: bool = True) -> Estimate:
+        """The tip pose for one moment: one decoded frame, or a tuple of one frame per camera
+        (``self.cameras`` order), each an ``av.VideoFrame`` or a numpy uint8 RGB HxWx3 / grey HxW array.
+
+        ``t`` (s) is the frames' capture time, used by temporal filters; wall-clock time if omitted.
+        ``servo_deg``: the present servo angle, required by a model trained with it (ignored by
+        others). ``valid=False`` (sequence models): estimate from this frame but keep the state as it
+        was, for frames that must not count as the recent past (a flash, cameras not paired in time).
         """
         self._check_open()
+        if self.is_sequence:
+            return self._estimate_step(self._frame_list(frames), t, servo_deg, bool(valid))
+        got = self._frame_list(frames) if isinstance(frames, (tuple, list)) and len(frames) and \
+            isinstance(frames[0], (np.ndarray, av.VideoFrame)) else (frames,)
         t0 = time.perf_counter()
-        x = self._backend.prepare(self._resize(frame)[None])
+        x = self._backend.prepare(self._resize(got[0])[None])
         t1 = time.perf_counter()
         xyz = self._backend.infer(x)[0]
         t2 = time.perf_counter()
@@ -215,10 +358,64 @@ class TipEstimator:
             inference_ms=(t2 - t1) * 1e3,
         )
 
-    def estimate_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
-        """(N, 3) positions in mm for N frames (a list, or a uint8 NxHxWx3 array); no post-processing,
-        as temporal filters belong to one live stream."""
+    def _luma_into(self, k: int, frame) -> None:
+        """Camera ``k``'s frame -> the model's grey input, written into the reused input buffer."""
+        w, h = self.input_size
+        if isinstance(frame, np.ndarray) and frame.dtype == np.uint8 and frame.shape == (h, w):
+            self._frames[0, k] = frame  # already the model's input (a frame of the dataset's luma cache)
+            return
+        if not isinstance(frame, (np.ndarray, av.VideoFrame)):
+            raise InputError(None, f"camera {self.cameras[k]}: a frame must be an av.VideoFrame or a numpy uint8 "
+                                   f"array, got {type(frame).__name__}")
+        try:
+            self._frames[0, k] = luma_small(frame, self.input_size)
+        except InputError as e:
+            raise InputError(None, f"camera {self.cameras[k]}: {e.message}") from None
+
+    def _servo_value(self, servo_deg) -> float | None:
+        if not self.uses_servo:
+            return None
+        if servo_deg is None:
+            raise InputError(None, "this model was trained with the servo angle: pass servo_deg (degrees; "
+                                   "`tipsense run --servo FILE|udp://HOST:PORT`)")
+        try:
+            value = float(servo_deg)
+        except (TypeError, ValueError):
+            raise InputError(None, f"servo_deg must be a number of degrees, got {servo_deg!r}") from None
+        if not math.isfinite(value):
+            raise InputError(None, f"servo_deg must be finite, got {value}")
+        return value
+
+    def _estimate_step(self, frames: tuple, t: float | None, servo_deg, valid: bool) -> Estimate:
+        t0 = time.perf_counter()
+        servo = self._servo_value(servo_deg)
+        for k, frame in enumerate(frames):
+            self._luma_into(k, frame)
+        t1 = time.perf_counter()
+        xyz, rot, self._state = self._backend.step(self._frames, servo, self._state, valid)
+        t2 = time.perf_counter()
+        q = quaternion_from_matrix(rot) if self.has_orientation else (None, None, None, None)
+        if len(self.postprocess):
+            xyz = np.asarray(self.postprocess(xyz, time.monotonic() if t is None else float(t)), dtype=np.float64)
+        t3 = time.perf_counter()
+        return Estimate(float(xyz[0]), float(xyz[1]), float(xyz[2]), latency_ms=(t3 - t0) * 1e3,
+                        preprocess_ms=(t1 - t0) * 1e3, inference_ms=(t2 - t1) * 1e3,
+                        qx=q[0], qy=q[1], qz=q[2], qw=q[3], valid=valid)
+
+    def reset(self) -> None:
+        """Forget the past: zero a sequence model's state and reset the post-processing filters."""
         self._check_open()
+        if self.is_sequence:
+            self._state = self._backend.initial_state()
+        self.postprocess.reset()
+
+    def estimate_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
+        """(N, 3) positions in mm for N frames (a list, or a uint8 NxHxWx3 array) of a single-frame
+        model; no post-processing, as temporal filters belong to one live stream."""
+        self._check_open()
+        if self.is_sequence:
+            raise TipsenseError(f"{self.meta['architecture']} carries state from frame to frame: call estimate() "
+                                "once per frame, in time order (estimate_batch is for single-frame models)")
         if isinstance(frames, np.ndarray) and frames.ndim == 4:
             frames = list(frames)
         resized = [self._resize(f, i) for i, f in enumerate(frames)]

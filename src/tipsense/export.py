@@ -1,10 +1,20 @@
 """Export a model folder to a self-contained ONNX file for the robot (ONNX Runtime, TensorRT).
 
-The graph takes one float32 NCHW RGB image with pixel values in [0, 255] at the model's input
-size (static shape, batch 1) and returns the tip position in mm: normalisation and target
-de-scaling are folded in, so the robot only resizes and transposes. Opset 13, which TensorRT 8.2
-(JetPack 4.6, the Jetson Nano's last) parses. Everything else a user needs — camera, input size,
-resize method, units, the full model.json — is in the file's ``metadata_props``.
+Two graphs, both opset 13 with static shapes (batch 1), normalisation and target de-scaling folded in:
+
+- the seed's networks (SimpleCNN family): one float32 NCHW RGB image, pixel values 0..255, at the
+  model's input size -> ``position_mm`` [1, 3];
+- TipNet (sequence models): one live step, ``TipNet.step``. Inputs ``frames`` [1, cameras, H, W]
+  grey (uint8, or float32 0..255 with ``float_input=True`` for TensorRT < 8.5, which has no uint8
+  inputs), ``servo_deg`` [1, 1] float32 (only when the model was trained with the servo angle),
+  ``state_in`` [1, S] float32 (zeros at a stream's start) and ``valid`` [1] float32 (1: update the
+  state with this frame, 0: keep it, e.g. for a flash or an unpaired camera); outputs
+  ``position_mm`` [1, 3], ``rotation`` [1, 3, 3] (columns are the tip frame's axes in frame B) and
+  ``state_out`` [1, S], which the caller feeds back as the next frame's ``state_in``.
+
+Everything else a user needs — cameras, input size, resize method, units, servo, state size, the
+full model.json — is in the file's ``metadata_props``. Opset 13 is what TensorRT 8.2 (JetPack 4.6,
+the Jetson Nano's last) parses.
 """
 
 from __future__ import annotations
@@ -20,7 +30,7 @@ from torch import nn
 
 from .errors import InputError, TipsenseError
 from .fsutil import atomic_file
-from .preprocess import RESIZE_NAME, normalize
+from .preprocess import LUMA_NAME, RESIZE_NAME, normalize
 
 OPSET = 13
 ONNX_SCHEMA = "tipsense.onnx/1"
@@ -50,6 +60,8 @@ class Deployable(nn.Module):
 
 def metadata_props(meta: dict[str, Any]) -> dict[str, str]:
     """The key/value pairs stored in the ONNX file: how to feed it and what comes out."""
+    if is_sequence_meta(meta):
+        return sequence_metadata_props(meta)
     inp = meta["input"]
     return {
         "tipsense.schema": ONNX_SCHEMA,
@@ -67,29 +79,99 @@ def metadata_props(meta: dict[str, Any]) -> dict[str, str]:
     }
 
 
-def onnx_bytes(model: nn.Module, meta: dict[str, Any]) -> bytes:
-    """Trace ``model`` (eval mode) with its metadata into ONNX bytes, metadata_props included."""
+# ------------------------------------------------------------------------------ TipNet's step graph
+FRAMES_NAME, SERVO_NAME, STATE_IN_NAME, VALID_NAME = "frames", "servo_deg", "state_in", "valid"
+ROTATION_NAME, STATE_OUT_NAME = "rotation", "state_out"
+
+
+def is_sequence_meta(meta: dict[str, Any]) -> bool:
+    from .models import is_sequence
+
+    return is_sequence(str(meta.get("architecture", "")))
+
+
+def sequence_io(meta: dict[str, Any]) -> dict[str, Any]:
+    """What a TipNet graph reads and writes, from its model.json: cameras, size, servo, state size."""
+    inp = meta["input"]
+    arch = meta.get("arch", {})
+    cameras = list(inp.get("cameras") or [inp.get("camera", "cam0")])
+    if len(cameras) != int(arch.get("cameras", len(cameras))):
+        raise InputError(None, f"model.json: input.cameras {cameras} but arch.cameras {arch.get('cameras')}")
+    return {
+        "cameras": cameras,
+        "width": int(inp["width"]),
+        "height": int(inp["height"]),
+        "format": str(inp.get("format", "gray")),
+        "resize": str(inp.get("resize", LUMA_NAME)),
+        "servo": bool((meta.get("servo") or {}).get("used", arch.get("servo", False))),
+        "state_size": int((meta.get("state") or {}).get("size", arch.get("hidden", 64))),
+        "orientation": bool(arch.get("orientation", True)),
+    }
+
+
+def sequence_metadata_props(meta: dict[str, Any], *, float_input: bool = False) -> dict[str, str]:
+    io_ = sequence_io(meta)
+    c, h, w, s = len(io_["cameras"]), io_["height"], io_["width"], io_["state_size"]
+    dtype = "float32 (values 0..255)" if float_input else "uint8"
+    inputs = [f"{FRAMES_NAME}: {dtype} [1, {c}, {h}, {w}] grey, cameras {','.join(io_['cameras'])} in this order"]
+    if io_["servo"]:
+        inputs.append(f"{SERVO_NAME}: float32 [1, 1] present servo angle, degrees")
+    inputs += [f"{STATE_IN_NAME}: float32 [1, {s}] (zeros at a stream's start; feed back {STATE_OUT_NAME})",
+               f"{VALID_NAME}: float32 [1] (1 updates the state with this frame, 0 keeps it)"]
+    return {
+        "tipsense.schema": ONNX_SCHEMA,
+        "tipsense.architecture": str(meta["architecture"]),
+        "tipsense.camera": io_["cameras"][0],
+        "tipsense.cameras": ",".join(io_["cameras"]),
+        "tipsense.input_width": str(w),
+        "tipsense.input_height": str(h),
+        "tipsense.input_format": io_["format"],
+        "tipsense.input_dtype": "float32" if float_input else "uint8",
+        "tipsense.resize": io_["resize"],
+        "tipsense.servo_used": "true" if io_["servo"] else "false",
+        "tipsense.state_size": str(s),
+        "tipsense.input": "; ".join(inputs),
+        "tipsense.normalization": "folded into the graph (frames / 255 - mean) / std; servo (deg - mean) / std",
+        "tipsense.output": f"{OUTPUT_NAME}: float32 [1, 3] x,y,z mm; {ROTATION_NAME}: float32 [1, 3, 3] rotation "
+        f"matrix of the tip in frame B{'' if io_['orientation'] else ' (identity: trained without orientation)'}; "
+        f"{STATE_OUT_NAME}: float32 [1, {s}]",
+        "tipsense.units": str(meta["targets"].get("units", "mm")),
+        "tipsense.model_json": json.dumps(meta),
+    }
+
+
+class SequenceStep(nn.Module):
+    """``TipNet.step`` with positional inputs, as the graph takes them (servo only when used)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, frames: torch.Tensor, *rest: torch.Tensor):
+        # float32 0..255 frames need nothing more: step's ``.float()`` is then a no-op (no uint8
+        # Cast in the graph, which TensorRT < 8.5 could not build).
+        servo, state, valid = rest if self.model.use_servo else (None, *rest)
+        return self.model.step(frames, servo, state, valid)
+
+
+def sequence_dummies(meta: dict[str, Any], *, float_input: bool = False) -> dict[str, torch.Tensor]:
+    """Zero inputs of the graph's static shapes, by input name, in the graph's order."""
+    io_ = sequence_io(meta)
+    frames = torch.zeros(1, len(io_["cameras"]), io_["height"], io_["width"],
+                         dtype=torch.float32 if float_input else torch.uint8)
+    out = {FRAMES_NAME: frames}
+    if io_["servo"]:
+        out[SERVO_NAME] = torch.zeros(1, 1)
+    out[STATE_IN_NAME] = torch.zeros(1, io_["state_size"])
+    out[VALID_NAME] = torch.ones(1)
+    return out
+
+
+def _finish(raw: bytes, props: dict[str, str]) -> bytes:
     import onnx
 
-    wrapper = Deployable(model, meta).eval()
-    inp = meta["input"]
-    dummy = torch.zeros(1, 3, int(inp["height"]), int(inp["width"]), dtype=torch.float32)
-    buf = io.BytesIO()
-    with torch.no_grad(), warnings.catch_warnings():
-        # normalize() builds its mean/std tensors from lists: constants in the graph, as intended.
-        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
-        torch.onnx.export(
-            wrapper,
-            (dummy,),
-            buf,
-            dynamo=False,  # the TorchScript exporter gives plain opset-13 graphs TensorRT 8.2 reads
-            opset_version=OPSET,
-            input_names=[INPUT_NAME],
-            output_names=[OUTPUT_NAME],
-            do_constant_folding=True,
-        )
-    proto = onnx.load_from_string(buf.getvalue())
-    for key, value in metadata_props(meta).items():
+    proto = onnx.load_from_string(raw)
+    for key, value in props.items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = key, value
     proto.producer_name = "tipsense"
@@ -97,7 +179,41 @@ def onnx_bytes(model: nn.Module, meta: dict[str, Any]) -> bytes:
     return proto.SerializeToString()
 
 
-def export_onnx(run: str | Path, onnx_path: str | Path) -> Path:
+def _trace(wrapper: nn.Module, args: tuple, input_names: list[str], output_names: list[str]) -> bytes:
+    buf = io.BytesIO()
+    with torch.no_grad(), warnings.catch_warnings():
+        # Constants built from lists or Python numbers are constants in the graph, as intended.
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        torch.onnx.export(
+            wrapper,
+            args,
+            buf,
+            dynamo=False,  # the TorchScript exporter gives plain opset-13 graphs TensorRT 8.2 reads
+            opset_version=OPSET,
+            input_names=input_names,
+            output_names=output_names,
+            do_constant_folding=True,
+        )
+    return buf.getvalue()
+
+
+def onnx_bytes(model: nn.Module, meta: dict[str, Any], *, float_input: bool = False) -> bytes:
+    """Trace ``model`` (eval mode) with its metadata into ONNX bytes, metadata_props included.
+    ``float_input`` (TipNet only): frames as float32 0..255 instead of uint8, for TensorRT < 8.5."""
+    if is_sequence_meta(meta):
+        dummies = sequence_dummies(meta, float_input=float_input)
+        raw = _trace(SequenceStep(model).eval(), tuple(dummies.values()), list(dummies),
+                     [OUTPUT_NAME, ROTATION_NAME, STATE_OUT_NAME])
+        return _finish(raw, sequence_metadata_props(meta, float_input=float_input))
+    if float_input:
+        raise TipsenseError(f"--float-input applies to TipNet; {meta['architecture']} graphs already take float32")
+    inp = meta["input"]
+    dummy = torch.zeros(1, 3, int(inp["height"]), int(inp["width"]), dtype=torch.float32)
+    raw = _trace(Deployable(model, meta).eval(), (dummy,), [INPUT_NAME], [OUTPUT_NAME])
+    return _finish(raw, metadata_props(meta))
+
+
+def export_onnx(run: str | Path, onnx_path: str | Path, *, float_input: bool = False) -> Path:
     """Write ``run``'s model as ONNX to ``onnx_path`` (atomically; an existing file is replaced)."""
     from .models import load_model
 
@@ -107,7 +223,10 @@ def export_onnx(run: str | Path, onnx_path: str | Path) -> Path:
     if onnx_path.suffix.lower() != ".onnx":
         raise TipsenseError(f"{onnx_path}: the output file name must end in .onnx")
     model, meta = load_model(run)
-    data = onnx_bytes(model, meta)
+    try:
+        data = onnx_bytes(model, meta, float_input=float_input)
+    except InputError as e:  # a model.json whose parts disagree: name the file
+        raise InputError(run / "model.json", e.message) from None
     with atomic_file(onnx_path) as tmp:
         tmp.write_bytes(data)
     return onnx_path

@@ -4,6 +4,7 @@
 Ships two temporal filters a user can switch on: the One Euro filter (Casiez et al., CHI 2012),
 which smooths jitter at rest yet follows fast motion, and a constant-velocity Kalman filter.
 Both keep state, so use one instance per camera stream and call ``reset()`` between streams.
+``quaternion_from_matrix`` turns a network's rotation matrix into the project's (qx, qy, qz, qw).
 """
 
 from __future__ import annotations
@@ -14,6 +15,33 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 Step = Callable[[np.ndarray, float], np.ndarray]
+
+
+def quaternion_from_matrix(r) -> tuple[float, float, float, float]:
+    """A 3x3 rotation matrix -> unit quaternion (qx, qy, qz, qw) with qw >= 0 (scipy's order).
+
+    Shepperd's method: divide by the largest of the four |q| candidates, so no branch loses
+    precision near 180 degrees. Plain floats, because the live path calls it once per frame and
+    scipy's Rotation costs ~30x more for a single matrix.
+    """
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = np.asarray(r, dtype=np.float64).reshape(9).tolist()
+    trace = m00 + m11 + m22
+    if trace >= max(m00, m11, m22):
+        s = 2.0 * math.sqrt(max(1.0 + trace, 0.0))
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 0.0))
+        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 0.0))
+        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
+    else:
+        s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 0.0))
+        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) or 1.0
+    sign = -1.0 if q[3] < 0 else 1.0  # q and -q are one rotation: report the one with qw >= 0
+    k = sign / norm
+    return q[0] * k, q[1] * k, q[2] * k, q[3] * k
 
 
 class Chain:

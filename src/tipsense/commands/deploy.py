@@ -15,24 +15,35 @@ from .common import app, parse_size, print_json, user_errors  # noqa: F401
 def export(
     run: Path = typer.Argument(..., help="Model folder (model.json + model.safetensors) written by `tipsense train`."),
     onnx: Path = typer.Option(..., "--onnx", help="Output .onnx file (written atomically; replaced if present)."),
+    float_input: bool = typer.Option(
+        False, "--float-input", help="TipNet: frames as float32 0..255 instead of uint8 (TensorRT before 8.5, e.g. a Jetson Nano's 8.2)."
+    ),
 ):
-    """Export a trained model to ONNX (opset 13, static 1x3xHxW float input in 0..255, output mm)."""
-    from ..export import export_onnx, metadata_props
+    """Export a trained model to ONNX (opset 13, static shapes, output mm). TipNet: one live step,
+    uint8 grey frames + servo angle + state in, position, rotation and state out (docs/jetson.md)."""
+    from ..export import export_onnx, is_sequence_meta, metadata_props, sequence_metadata_props
     from ..models import read_model_meta
 
-    path = export_onnx(run, onnx)
-    props = metadata_props(read_model_meta(run))
+    path = export_onnx(run, onnx, float_input=float_input)
+    meta = read_model_meta(run)
+    props = sequence_metadata_props(meta, float_input=float_input) if is_sequence_meta(meta) else metadata_props(meta)
     typer.echo(f"wrote {path}")
     typer.echo(f"  input : {props['tipsense.input']}")
-    typer.echo(f"  resize: {props['tipsense.resize']} from the camera frame; output {props['tipsense.output']} mm")
+    typer.echo(f"  resize: {props['tipsense.resize']} from the camera frame")
+    typer.echo(f"  output: {props['tipsense.output']}")
 
 
 @app.command("run")
 @user_errors
 def run_cmd(
     model: Path = typer.Option(..., "--model", help="Model folder or exported .onnx file."),
-    source: str = typer.Option(
-        ..., "--source", help="Video file, V4L2 device (/dev/videoN) or GStreamer pipeline (contains '!')."
+    source: list[str] = typer.Option(
+        ..., "--source", help="Video file, V4L2 device (/dev/videoN) or GStreamer pipeline (contains '!'); once per "
+        "camera of the model, in its order (cam0 first: its frames drive the stream, the others pair by time)."
+    ),
+    servo: str = typer.Option(
+        None, "--servo", help="Servo angle for a model trained with it: a servo log (t, goal_deg, present_deg) or "
+        "udp://HOST:PORT (udp://:PORT = localhost) to receive 'ANGLE' or 'T ANGLE' text datagrams."
     ),
     out: list[str] = typer.Option(
         ["-"], "--out", help="'-' (JSON lines on stdout), FILE (.csv, else JSON lines) or udp://HOST:PORT; repeatable."
@@ -46,7 +57,8 @@ def run_cmd(
     reopen_s: float = typer.Option(10.0, "--reopen-s", help="Live cameras: how long to keep reopening a lost camera, s."),
     max_frames: int = typer.Option(None, "--max-frames", help="Stop after this many estimated frames."),
 ):
-    """Stream tip positions from a camera or video: one JSON object per frame (t, frame, x, y, z, latency_ms)."""
+    """Stream tip poses from cameras or videos: one JSON object per frame (t, frame, x, y, z, latency_ms;
+    TipNet adds qx, qy, qz, qw and valid)."""
     from ..errors import TipsenseError
     from ..live import run_live
     from ..postprocess import make_filter
@@ -58,6 +70,7 @@ def run_cmd(
     stats = run_live(
         model,
         source,
+        servo=servo,
         out=out,
         fast=fast,
         backend=backend,
