@@ -122,6 +122,7 @@ def find_camera_flash(
     exposure_s: float,
     *,
     where: str,
+    min_ratio: float = MIN_DROP_RATIO,
 ) -> CameraFlash:
     """Find the flash end (largest drop in mean intensity) and the lit frames in one camera stream.
 
@@ -154,7 +155,7 @@ def find_camera_flash(
             frame=i + 1,
         )
     ratio = best / second if second > 0 else float("inf")
-    if ratio < MIN_DROP_RATIO:
+    if ratio < min_ratio:
         j = int(np.argmax(others))
         raise InputError(
             where,
@@ -236,6 +237,7 @@ def find_mocap_flash(
     *,
     where: str,
     line_of=None,
+    min_ratio: float = MIN_BLACKOUT_RATIO,
 ) -> MocapFlash:
     """The end of the tracking blackout: the longest run of untracked tip samples near the start.
 
@@ -262,7 +264,7 @@ def find_mocap_flash(
         )
     second = int(lengths[order[1]]) if lengths.size > 1 else 0
     ratio = (b - a) / second if second else float("inf")
-    if ratio < MIN_BLACKOUT_RATIO:
+    if ratio < min_ratio:
         a2 = runs[order[1]][0]
         raise InputError(
             where,
@@ -324,6 +326,106 @@ def flash_offset_bounds(cams: list[CameraFlash], mocap: MocapFlash) -> tuple[flo
     lo = min(f.off_lo_s for f in cams) - m.first_tracked_s
     hi = max(f.off_hi_s for f in cams) - m.last_untracked_s
     return float(lo), float(hi), []
+
+
+# The confidence a flash identification needs by default: 0.5 is a flash (and a blackout) at least
+# twice as strong as any other candidate in its stream.
+DEFAULT_MIN_CONFIDENCE = 0.5
+# The flash sits near the start of a take: it must begin within this fraction of each recording.
+FLASH_START_FRACTION = 0.5
+
+
+def ratio_for_confidence(confidence: float) -> float:
+    """The candidate ratio (strongest / next strongest) that gives ``confidence`` = 1 - 1/ratio."""
+    return 1.0 / max(1e-9, 1.0 - float(confidence))
+
+
+def identification_confidence(cams: list[CameraFlash], mocap: MocapFlash) -> float:
+    """How surely the chosen flash is the flash, 0..1: 1 - 1/ratio for the weakest stream, where
+    ratio is how much the chosen candidate stands out from the next one (inf: the only one)."""
+    ratios = [f.drop_ratio for f in cams] + [mocap.ratio]
+    return float(min(1.0 - 1.0 / r if np.isfinite(r) else 1.0 for r in ratios))
+
+
+def camera_flash_span(cams: list[CameraFlash]) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The on and off intervals every camera allows (host s), or None when they share none."""
+    on = _intersect([(f.on_lo_s, f.on_hi_s) for f in cams])
+    off = _intersect([(f.off_lo_s, f.off_hi_s) for f in cams])
+    return None if on is None or off is None else (on, off)
+
+
+def mocap_flash_span(m: MocapFlash) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The on and off intervals the blackout allows (mocap s): the light went on after the last
+    tracked sample and by the first untracked one, off after the last untracked and by the first
+    tracked one."""
+    return (m.last_tracked_before_s, m.start_s), (m.last_untracked_s, m.first_tracked_s)
+
+
+def flash_disagreements(
+    cams: dict[str, CameraFlash],
+    mocap: MocapFlash,
+    *,
+    video_span_s: tuple[float, float],
+    mocap_span_s: tuple[float, float],
+    frame_period_s: float,
+    mocap_period_s: float,
+) -> list[str]:
+    """Why the flash the cameras saw and the blackout the mocap saw cannot be the same event
+    (empty when they agree). Each stream was searched on its own; here they must tell one story:
+    the cameras the same edges, the flash as long as the blackout, both near the start."""
+    problems = []
+    flashes = list(cams.values())
+    # Cameras share the host clock; their edge intervals are strict up to timestamp jitter, so
+    # edges more than a frame apart are two different events.
+    offs = [f.off_s for f in flashes]
+    if max(offs) - min(offs) > frame_period_s:
+        problems.append("the cameras see the light go off at different times ("
+                        + ", ".join(f"{c} {f.off_s:.3f} s" for c, f in cams.items()) + ")")
+    span = camera_flash_span(flashes)
+    if span is None:
+        (on_lo, on_hi) = (max(f.on_lo_s for f in flashes), min(f.on_hi_s for f in flashes))
+        (off_lo, off_hi) = (max(f.off_lo_s for f in flashes), min(f.off_hi_s for f in flashes))
+    else:
+        (on_lo, on_hi), (off_lo, off_hi) = span
+    (m_on_lo, m_on_hi), (m_off_lo, m_off_hi) = mocap_flash_span(mocap)
+    if np.all(np.isfinite([on_lo, on_hi, m_on_lo])):
+        cam_len = (off_lo - on_hi, off_hi - on_lo)
+        m_len = (m_off_lo - m_on_hi, m_off_hi - m_on_lo)
+        # A body can be lost a sample early or late by chance; allow two samples and timestamp jitter.
+        tol = 2.0 * mocap_period_s + 0.005
+        if cam_len[0] > m_len[1] + tol or m_len[0] > cam_len[1] + tol:
+            problems.append(f"the cameras' flash lasts {_mid(cam_len):.3f} s but the mocap blackout {_mid(m_len):.3f} s")
+    for what, start, (lo, hi) in (("the cameras' flash starts {} % into the video", on_hi if np.isfinite(on_hi) else off_lo, video_span_s),
+                                  ("the mocap blackout starts {} % into the mocap take", mocap.start_s, mocap_span_s)):
+        where = (start - lo) / max(hi - lo, 1e-9)
+        if where > FLASH_START_FRACTION:
+            problems.append(what.format(f"{100 * where:.0f}") + " (a sync flash comes near the start)")
+    return problems
+
+
+def _mid(iv: tuple[float, float]) -> float:
+    return 0.5 * (iv[0] + iv[1])
+
+
+def describe_flash(cams: dict[str, CameraFlash], mocap: MocapFlash | None) -> str:
+    """What each stream holds, in one line, for an error message: the cameras' flash (host clock)
+    and the mocap's blackout (mocap clock), with times and lengths."""
+    parts = []
+    if cams:
+        flashes = list(cams.values())
+        on = min(f.on_s for f in flashes)
+        off = float(np.median([f.off_s for f in flashes]))
+        parts.append(f"cameras: flash {on:.3f}-{off:.3f} s host ({off - on:.3f} s; "
+                     + ", ".join(f"{c} off {f.off_s:.3f} s, drop ratio {f.drop_ratio:.1f}" for c, f in cams.items()) + ")")
+    else:
+        parts.append("cameras: no flash found")
+    if mocap is not None:
+        parts.append(f"mocap: blackout {mocap.start_s:.3f}-{mocap.first_tracked_s:.3f} s mocap "
+                     f"({mocap.first_tracked_s - mocap.start_s:.3f} s, {mocap.run[1] - mocap.run[0]} samples, "
+                     + (f"{mocap.ratio:.1f}x the next longest run)" if np.isfinite(mocap.ratio) else "the only run)"))
+    else:
+        parts.append("mocap: no blackout found")
+    return "; ".join(parts)
 
 
 def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:

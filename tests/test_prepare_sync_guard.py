@@ -1,0 +1,173 @@
+"""The clock sync refuses to guess, and a take that prepares but looks wrong says so.
+
+Built on copies of one take of the tiny simulated study whose mocap.csv is edited the way real
+recordings go wrong: the flood-light blackout missing (tracked values over it) and occlusions
+elsewhere in the take. Each must stop `prepare` with one line that names the take and the
+--offset flag, leaving nothing behind; the untouched study must still sync.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tipsense.commands import app
+from tipsense.io.motive import read_motive
+from tipsense.prepare.sync import runs_of
+
+HEADER_LINES = 7  # the simulator's Motive 1.23 export: 7 header lines, then one line per sample
+RATE_HZ = 60.0
+
+
+@pytest.fixture
+def take(tiny_study, tmp_path) -> Path:
+    """A copy of take s001 without its truth/ (a real session has none), named 'take_x'."""
+    dst = tmp_path / "take_x"
+    shutil.copytree(tiny_study / "s001", dst, ignore=shutil.ignore_patterns("truth"))
+    return dst
+
+
+def _rows(session: Path) -> tuple[list[str], list[list[str]]]:
+    lines = (session / "mocap.csv").read_text().splitlines()
+    return lines[:HEADER_LINES], [ln.split(",") for ln in lines[HEADER_LINES:]]
+
+
+def _write(session: Path, head: list[str], rows: list[list[str]]) -> None:
+    (session / "mocap.csv").write_text("\n".join(head + [",".join(r) for r in rows]) + "\n")
+
+
+def _blackout(session: Path) -> tuple[int, int]:
+    """Sample range [a, b) of the flood-light blackout: the longest run with the tip untracked."""
+    tip = read_motive(session / "mocap.csv").body("tip")
+    untracked = ~np.isfinite(tip[["x", "y", "z"]].to_numpy()).all(axis=1)
+    return max(runs_of(untracked), key=lambda r: r[1] - r[0])
+
+
+def _remove_blackout(session: Path) -> tuple[list[str], list[list[str]], int]:
+    """Fill the blackout's rows with the first tracked sample after it (tip and base), as if the
+    flood light had never blinded the mocap; returns the rows and the blackout's length."""
+    a, b = _blackout(session)
+    head, rows = _rows(session)
+    for i in range(a, b):
+        rows[i] = rows[i][:2] + rows[b][2:]
+    return head, rows, b - a
+
+
+def _occlude(rows: list[list[str]], start: int, n: int) -> None:
+    """Every body untracked for n samples from start (empty cells, as Motive writes them)."""
+    for i in range(start, start + n):
+        rows[i] = rows[i][:2] + [""] * (len(rows[i]) - 2)
+
+
+def _prepare(session: Path, out: Path, *extra: str):
+    return CliRunner().invoke(app, ["prepare", str(session), "--out", str(out), "--size", "32x32", "--no-progress", *extra])
+
+
+def _assert_refused(res, out: Path) -> str:
+    assert res.exit_code != 0
+    assert not out.exists()
+    assert not list(out.parent.glob(f".{out.name}.*"))  # no temporary folder left either
+    assert "Traceback" not in res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1, res.output  # one line says it all
+    return errors[0]
+
+
+@pytest.mark.parametrize("length_s", [0.5, None], ids=["short-occlusion", "flash-long-occlusion"])
+def test_no_blackout_and_one_occlusion_mid_take_is_refused(take, tmp_path, length_s):
+    head, rows, flash_n = _remove_blackout(take)
+    n = int(round(length_s * RATE_HZ)) if length_s else flash_n  # as long as the real flash, too
+    _occlude(rows, len(rows) // 2, n)
+    _write(take, head, rows)
+    out = tmp_path / "ds"
+    msg = _assert_refused(_prepare(take, out), out)
+    assert "take_x" in msg and "--offset" in msg
+    assert "mocap.csv" in msg and "cameras: flash" in msg and "mocap: blackout" in msg  # what each stream holds
+    # With the offset given by hand the same take prepares.
+    assert _prepare(take, tmp_path / "ds2", "--offset", "1.0").exit_code == 0
+
+
+def test_no_blackout_and_two_similar_occlusions_is_refused(take, tmp_path):
+    head, rows, _ = _remove_blackout(take)
+    n = int(0.5 * RATE_HZ)
+    _occlude(rows, len(rows) // 3, n)
+    _occlude(rows, 2 * len(rows) // 3, n + 2)
+    _write(take, head, rows)
+    out = tmp_path / "ds"
+    msg = _assert_refused(_prepare(take, out), out)
+    assert "take_x" in msg and "--offset" in msg and "ambiguous" in msg
+    assert "--min-sync-confidence" in msg
+    # Lowering the bar picks the longer occlusion, which still disagrees with the cameras' flash.
+    msg = _assert_refused(_prepare(take, out, "--min-sync-confidence", "0.01"), out)
+    assert "not the same event" in msg and "--offset" in msg
+
+
+def test_normal_study_syncs_inside_its_flash_window_and_reports_the_truth_error(tiny_study, tmp_path):
+    from tipsense.prepare.build import prepare_dataset
+
+    out = tmp_path / "ds"
+    summary = prepare_dataset([tiny_study], out, size=(32, 32), progress=False, min_sync_confidence=0.6)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["processing"]["min_sync_confidence"] == 0.6
+    for sid, s in info["sessions"].items():
+        sy = s["sync"]
+        true = json.loads((tiny_study / sid / "truth" / "truth.json").read_text())["mocap_to_host_s"]
+        err_ms = 1000 * (sy["mocap_to_host_s"] - true)
+        assert sy["truth_error_ms"] == pytest.approx(err_ms, abs=1e-6)
+        assert summary["sessions"][sid]["truth_error_ms"] == pytest.approx(err_ms, abs=1e-6)
+        assert sy["confidence"] >= 0.6 and sy["min_confidence"] == 0.6
+        # The flash edges bound the offset strictly (up to camera timestamp jitter) ...
+        lo, hi = sy["flash_offset_bounds_s"]
+        assert lo - 0.001 <= true <= hi + 0.001, (sid, lo - true, hi - true)
+        # ... and the answer never strays further from the truth than the window it reports.
+        assert abs(err_ms) <= 1000 * sy["uncertainty_s"] * 2 + 1.0, (sid, err_ms)
+        assert s["warnings"] == [] or all(isinstance(w, str) for w in s["warnings"])
+
+
+def test_confidence_bar_above_the_evidence_is_refused(take, tmp_path):
+    out = tmp_path / "ds"
+    msg = _assert_refused(_prepare(take, out, "--min-sync-confidence", "0.99"), out)
+    assert "take_x" in msg and "--offset" in msg
+
+
+# ---------------------------------------------------------------------------------------------
+# Take health
+
+
+def test_take_with_no_valid_frames_is_an_error(take, tmp_path):
+    out = tmp_path / "ds"
+    msg = _assert_refused(_prepare(take, out, "--offset", "1000"), out)  # mocap lands far after the video
+    assert "take_x" in msg and "no valid frames" in msg
+
+
+def test_take_with_most_frames_invalid_warns_and_records_it(take, tmp_path):
+    head, rows = _rows(take)
+    a, b = _blackout(take)
+    # The tip lost for 20 of every 30 samples after the flash: long gaps, so most frames unlabelled.
+    for i in range(b + 30, len(rows) - 30, 30):
+        for j in range(i, i + 20):
+            rows[j] = rows[j][:2] + [""] * 8 + rows[j][10:]  # the tip's 8 cells only
+    _write(take, head, rows)
+    out = tmp_path / "ds"
+    res = _prepare(take, out)
+    assert res.exit_code == 0, res.output
+    assert "warning: take take_x: only" in res.output and "frames valid" in res.output
+    warnings = json.loads((out / "meta" / "info.json").read_text())["sessions"]["take_x"]["warnings"]
+    assert any("frames valid" in w for w in warnings)
+    assert not any("overlap" in w for w in warnings)
+
+
+def test_mocap_covering_little_of_the_video_warns_and_records_it(take, tmp_path):
+    head, rows = _rows(take)
+    _write(take, head, rows[: int(0.6 * len(rows))])  # the mocap export stopped early
+    out = tmp_path / "ds"
+    res = _prepare(take, out)
+    assert res.exit_code == 0, res.output
+    assert "warning: take take_x: video and mocap overlap for" in res.output
+    warnings = json.loads((out / "meta" / "info.json").read_text())["sessions"]["take_x"]["warnings"]
+    assert any("overlap" in w for w in warnings)
