@@ -101,3 +101,11 @@ def test_servo_history_beats_the_servo_lookup_on_the_twin(free_study_dataset):
     # The lookup cannot tell loading from unloading or a lagging finger from a settled one.
     assert r["servo-history"]["mse_sum_mm2"] < 0.7 * r["servo"]["mse_sum_mm2"]
     assert r["servo-history"]["euclid_mm"]["mean"] < r["servo"]["euclid_mm"]["mean"]
+    # It estimates the tip's rotation too: far better than the training takes' mean rotation.
+    from scipy.spatial.transform import Rotation
+
+    ds = D.open_dataset(free_study_dataset)
+    quat = ds.frames[["qx", "qy", "qz", "qw"]].to_numpy()
+    tr, te = D.split_rows(ds, split, "train"), D.split_rows(ds, split, "test")
+    constant_deg = np.degrees((Rotation.from_quat(quat[te]) * Rotation.from_quat(quat[tr]).mean().inv()).magnitude())
+    assert r["servo-history"]["orientation_deg"]["mean"] < 0.5 * constant_deg.mean()

@@ -135,27 +135,52 @@ def servo_history_matrix(ds: D.Dataset, rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _fit_predict_servo_history(ds: D.Dataset, train_rows: np.ndarray, test_rows: np.ndarray, seed: int) -> np.ndarray:
+# Leaves of about 4% of the training frames (at most 80) keep the trees from memorising the few
+# builds of a small study; these settings were chosen on the validation takes of two simulated studies.
+SERVO_HISTORY_TREES = dict(max_iter=300, learning_rate=0.05, max_leaf_nodes=15, l2_regularization=1.0,
+                           early_stopping=False)
+_QUAT = ("qx", "qy", "qz", "qw")
+
+
+def _trees(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, seed: int) -> np.ndarray:
+    """One gradient-boosted tree ensemble per target column; (n_test, n_targets) predictions."""
     from sklearn.ensemble import HistGradientBoostingRegressor
     from threadpoolctl import threadpool_limits
 
-    xf, xt = servo_history_matrix(ds, train_rows), servo_history_matrix(ds, test_rows)
-    y = ds.targets(train_rows).astype(np.float64)
-    out = np.empty((len(test_rows), 3))
+    leaf = int(np.clip(len(x_train) // 25, 5, 80))
+    out = np.empty((len(x_test), y_train.shape[1]))
     # A tree step on a few thousand rows is too small to share: on a busy 2-core machine OpenMP
     # threads made one fit 13 s instead of 0.5 s.
-    # Leaves of about 4% of the training frames (at most 80) keep the trees from memorising the
-    # few builds of a small study; chosen on the validation takes of two simulated studies.
-    leaf = int(np.clip(len(train_rows) // 25, 5, 80))
     with threadpool_limits(1):
-        for k in range(3):  # one regressor per axis
+        for k in range(y_train.shape[1]):
             reg = HistGradientBoostingRegressor(**SERVO_HISTORY_TREES, min_samples_leaf=leaf, random_state=seed)
-            out[:, k] = reg.fit(xf, y[:, k]).predict(xt)
+            out[:, k] = reg.fit(x_train, y_train[:, k]).predict(x_test)
     return out
 
 
-SERVO_HISTORY_TREES = dict(max_iter=300, learning_rate=0.05, max_leaf_nodes=15, l2_regularization=1.0,
-                           early_stopping=False)
+def _tip_quaternions(ds: D.Dataset, rows: np.ndarray) -> np.ndarray | None:
+    """(n, 4) tip orientations of ``rows``, or None when the labels carry no usable orientation."""
+    if not all(c in ds.frames for c in _QUAT):
+        return None
+    q = ds.frames[list(_QUAT)].to_numpy(np.float64)[rows]
+    ok = np.isfinite(q).all(1) & (np.linalg.norm(q, axis=1) > 0.5)
+    return q if ok.all() else None
+
+
+def servo_history_predict(ds: D.Dataset, train_rows: np.ndarray, test_rows: np.ndarray, *,
+                          seed: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+    """Fit on the training rows' servo histories; return (n_test, 3) positions in mm and, when
+    the labels hold orientations, (n_test, 4) quaternions (else None)."""
+    from scipy.spatial.transform import Rotation
+
+    xf, xt = servo_history_matrix(ds, train_rows), servo_history_matrix(ds, test_rows)
+    pos = _trees(xf, ds.targets(train_rows).astype(np.float64), xt, seed)
+    q = _tip_quaternions(ds, train_rows)
+    if q is None:
+        return pos, None
+    # The rotation vector is continuous over the finger's range (bends well below 180 deg).
+    rotvec = _trees(xf, Rotation.from_quat(q).as_rotvec(), xt, seed)
+    return pos, Rotation.from_rotvec(rotvec).as_quat()
 
 
 def fit_predict(method: str, ds: D.Dataset, train_rows: np.ndarray, test_rows: np.ndarray, *, seed: int = 0) -> np.ndarray:
@@ -174,7 +199,7 @@ def fit_predict(method: str, ds: D.Dataset, train_rows: np.ndarray, test_rows: n
         st = np.nan_to_num(s[test_rows], nan=float(np.nanmean(s[train_rows])))
         return knn.predict(st[:, None])
     if method == "servo-history":
-        return _fit_predict_servo_history(ds, train_rows, test_rows, seed)
+        return servo_history_predict(ds, train_rows, test_rows, seed=seed)[0]
     if method == "werner":
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
@@ -207,8 +232,15 @@ def evaluate_baseline(method: str, dataset: str | Path, *, split: str | dict = "
     for name, rows in (("train", tr), (part, te)):
         if len(rows) == 0:
             raise InputError(ds.path, f"the split's {name} part has no frames in this dataset (is the split from another dataset?)")
-    p = fit_predict(method, ds, tr, te, seed=seed)
+    quat = None
+    if method == "servo-history":
+        p, quat = servo_history_predict(ds, tr, te, seed=seed)
+    else:
+        p = fit_predict(method, ds, tr, te, seed=seed)
     keep = ["trajectory", "x", "y", "z"] + (["condition"] if "condition" in ds.frames else [])
     df = ds.frames.iloc[te][keep].reset_index(drop=True)
     df[["px", "py", "pz"]] = p
+    if quat is not None and _tip_quaternions(ds, te) is not None:  # prediction_metrics adds orientation_deg
+        df[list(_QUAT)] = _tip_quaternions(ds, te)
+        df[[f"p{c}" for c in _QUAT]] = quat
     return {"baseline": method, "split_kind": split_obj["kind"], **prediction_metrics(df, split=part)}
