@@ -1,4 +1,4 @@
-"""Simulator speed: camera frames rendered AND H.264-encoded per second on one core at 480x360.
+"""Simulator speed: camera frames of a loaded finger rendered AND H.264-encoded per second on one core at 480x360.
 
 Prints human-readable lines, then one JSON line. The baseline in the same process is encoding
 alone (a constant frame), so the ratio shows what the renderer costs on top of the encoder.
@@ -24,15 +24,23 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
     torch.set_num_threads(1)
     from tipsense.io.videowrite import VideoWriter
     from tipsense.sim.kinematics import draw_build
-    from tipsense.sim.renderer import CameraRenderer, Look
+    from tipsense.sim.renderer import CameraRenderer, Look, view_from_strains
+    from tipsense.sim.shape import rest_strains, solve_statics
 
     build = draw_build(np.random.default_rng(0), "A")
     t0 = time.perf_counter()
     ren = CameraRenderer(build, "cam0", size, Look(ambient=0.4), seed=0)
-    setup_s = time.perf_counter() - t0
+    cold_s = time.perf_counter() - t0  # traces the build's grid of shapes (cached for its later takes)
+    t0 = time.perf_counter()
+    CameraRenderer(build, "cam1", size, Look(ambient=0.7, wear=0.5, marker=False), seed=1)
+    setup_s = time.perf_counter() - t0  # what every later take of this build costs per camera
+    # a loaded take: the servo sweeps while pushes across and in the bending plane come and go
     bends = 35 + 30 * np.sin(np.linspace(0, 6 * np.pi, n_frames))
+    push = np.stack([1.5 * np.sin(np.linspace(0, 9, n_frames)), 1.2 * np.cos(np.linspace(0, 7, n_frames)),
+                     np.zeros(n_frames)], 1)
+    views = view_from_strains(solve_statics(rest_strains(bends, build), push, build), build)
     with tempfile.TemporaryDirectory() as tmp:
-        frame = ren.render(20.0, 40.0)
+        frame = ren.render(views[0], 40.0)
         t0 = time.perf_counter()
         with VideoWriter(Path(tmp) / "enc.mp4", *size, 30) as vw:
             for k in range(n_frames):
@@ -40,22 +48,23 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
         enc_fps = n_frames / (time.perf_counter() - t0)
         t0 = time.perf_counter()
         for k in range(n_frames):
-            ren.render(bends[k], 2 * bends[k])
+            ren.render(views[k], 2 * bends[k])
         render_fps = n_frames / (time.perf_counter() - t0)
         t0 = time.perf_counter()
         with VideoWriter(Path(tmp) / "sim.mp4", *size, 30) as vw:
             for k in range(n_frames):
-                vw.write(ren.render(bends[k], 2 * bends[k], flicker=1.0), k / 30)
+                vw.write(ren.render(views[k], 2 * bends[k], flicker=1.0), k / 30)
         fps = n_frames / (time.perf_counter() - t0)
-    print(f"renderer setup (hit maps + textures, one camera): {setup_s:.2f} s")
+    print(f"renderer setup, first take of a build (traces its grid of shapes): {cold_s:.2f} s")
+    print(f"renderer setup, each later take of that build, per camera (texture atlas): {setup_s:.2f} s")
     print(f"encode only (baseline): {enc_fps:.1f} frames/s")
     print(f"render only: {render_fps:.1f} frames/s")
-    print(f"render + encode: {fps:.1f} frames/s at {size[0]}x{size[1]} on one core (target >= 100)")
+    print(f"render + encode: {fps:.1f} frames/s at {size[0]}x{size[1]} on one core (target >= 150)")
     print(f"render+encode / encode-only ratio: {fps / enc_fps:.2f}")
     out = {"benchmark": "sim_speed", "width": size[0], "height": size[1], "frames": n_frames,
            "fps_render_encode": round(fps, 1), "fps_render": round(render_fps, 1),
            "fps_encode_baseline": round(enc_fps, 1), "ratio_vs_encode": round(fps / enc_fps, 3),
-           "setup_s": round(setup_s, 2), "target_fps": 100}
+           "setup_s": round(setup_s, 2), "setup_first_take_of_build_s": round(cold_s, 2), "target_fps": 150}
     print(json.dumps(out))
     return out
 

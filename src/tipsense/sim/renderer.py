@@ -38,8 +38,10 @@ SLIT_WIDTH_MM = 0.45
 SLIT_SLANT_DEG = 12.0  # from the circumferential direction; mirrored on the other tube
 SOLID_END_MM = 13.0  # solid ring at each end of the tube, with a few round holes
 LED_D0_MM = 15.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
+LUT_OFFSET = 8192  # see CameraRenderer.__init__
 TONE_GAIN = 12.0  # exposure: linear radiance -> sensor signal before the tone curve
-ATLAS_COLUMNS = 1024  # texels around the tube (a power of two: render wraps with a bit mask)
+ATLAS_SHIFT = 9
+ATLAS_COLUMNS = 1 << ATLAS_SHIFT  # texels around the tube (a power of two: render wraps with a bit mask)
 N_VIEW = 5  # view vector: outer bend, inner bend (rad, in the bending plane), bending direction, twists
 
 
@@ -307,7 +309,7 @@ def _atlas_rows(build: Build, width: int) -> np.ndarray:
     v, rows = -build.inner_radius_mm, []
     while v < build.length_mm:
         rows.append(v)
-        v += float(np.clip(0.6 * _footprint(np.array(v), build, width), 0.03, 0.5))
+        v += float(np.clip(0.7 * _footprint(np.array(v), build, width), 0.05, 0.5))
     return np.array(rows + [build.length_mm])
 
 
@@ -419,27 +421,42 @@ def material_atlas(build: Build, cam: str, width: int, look: Look):
 
 
 # ------------------------------------------------------------------------------------ rendering
-def upsample(m: np.ndarray, f: int) -> np.ndarray:
-    """(C, h, w) -> (C, h f, w f): pixel-centre aligned bilinear upsampling by an integer factor, edges
-    clamped. Columns first on the small map, then whole rows (contiguous, the cheap direction)."""
+def _wrap(d: np.ndarray, period: float) -> np.ndarray:
+    return d - np.float32(period) * np.round(d / np.float32(period))
+
+
+def _upsample_axis(m: np.ndarray, f: int, axis: int, angle: int | None, period: float) -> np.ndarray:
+    """Pixel-centre aligned linear upsampling by an integer factor along ``axis`` (1 or 2) of a (C, h, w)
+    stack, edges clamped; channel ``angle`` is periodic (``period``) and steps across the wrap the short way."""
+    n = m.shape[axis]
+    first, last = np.take(m, [0], axis=axis), np.take(m, [n - 1], axis=axis)
+    pad = np.concatenate([first, m, last], axis=axis)
+    diff = np.diff(pad, axis=axis)
+    if angle is not None:
+        diff[angle] = _wrap(diff[angle], period)
+    shape = list(m.shape)
+    shape.insert(axis + 1, f)
+    out = np.empty(shape, np.float32)
+    sl = [slice(None)] * 3
+    for a in range(f):
+        pos = (a + 0.5) / f - 0.5
+        lo, wt = (0, pos + 1) if pos < 0 else (1, pos)
+        sl[axis] = slice(lo, lo + n)
+        dst = [slice(None)] * 4
+        dst[axis + 1] = a
+        np.multiply(diff[tuple(sl)], np.float32(wt), out=out[tuple(dst)])
+        out[tuple(dst)] += pad[tuple(sl)]
+    shape = list(m.shape)
+    shape[axis] *= f
+    return out.reshape(shape)
+
+
+def upsample(m: np.ndarray, f: int, angle: int | None = None, period: float = 2 * np.pi) -> np.ndarray:
+    """(C, h, w) -> (C, h f, w f) bilinear; columns first on the small map, then whole rows (the
+    contiguous, cheap direction). Channel ``angle`` (of ``period``) is interpolated across the wrap."""
     if f == 1:
         return m
-    c, h, w = m.shape
-    pad = np.concatenate([m[:, :, :1], m, m[:, :, -1:]], axis=2)
-    cols = np.empty((c, h, w, f), np.float32)
-    for a in range(f):
-        pos = (a + 0.5) / f - 0.5
-        lo, wt = (0, pos + 1) if pos < 0 else (1, pos)
-        cols[..., a] = pad[:, :, lo : lo + w] * np.float32(1 - wt) + pad[:, :, lo + 1 : lo + 1 + w] * np.float32(wt)
-    cols = cols.reshape(c, h, w * f)
-    pad = np.concatenate([cols[:, :1], cols, cols[:, -1:]], axis=1)
-    out = np.empty((c, h, f, w * f), np.float32)
-    for a in range(f):
-        pos = (a + 0.5) / f - 0.5
-        lo, wt = (0, pos + 1) if pos < 0 else (1, pos)
-        np.multiply(pad[:, lo : lo + h], np.float32(1 - wt), out=out[:, :, a])
-        out[:, :, a] += np.float32(wt) * pad[:, lo + 1 : lo + 1 + h]
-    return out.reshape(c, h * f, w * f)
+    return _upsample_axis(_upsample_axis(m, f, 2, angle, period), f, 1, angle, period)
 
 
 class CameraRenderer:
@@ -456,9 +473,6 @@ class CameraRenderer:
         ys = (np.arange(self.lh) + 0.5) * self.f_div - h / 2
         self._px, self._py = (a.astype(np.float32).ravel() for a in np.meshgrid(xs, ys))
         self._side = side
-        sc = (np.arange(side) + 0.5 - side / 2) * self.f_div
-        sx, sy = np.meshgrid(sc, sc)
-        self._rays = _camera_rays(sx, sy, _focal(w), build).T.astype(np.float32)  # (3, side^2), as traced
         self.rows, atlas = material_atlas(build, cam, w, look)
         self._atlas = atlas.ravel()
         self._n_rows = len(self.rows)
@@ -467,64 +481,96 @@ class CameraRenderer:
         r = np.hypot(xx + 0.5 - w / 2, yy + 0.5 - h / 2) / f
         self._vignette = (np.cos(np.clip(r, 0, 1.45)) ** 2).astype(np.float32).ravel()
         rng = np.random.default_rng(seed)
-        self._noise = (rng.normal(0, look.noise, (12, 3, h * w)) * (4095 / 4)).astype(np.float32)
+        # the tone LUT takes every uint16: signal s sits at s + LUT_OFFSET, so negative noise and bright
+        # flashes need no clipping pass (the LUT clamps at both ends)
+        self._noise = (rng.normal(0, look.noise, (12, 3, h * w)) * (4095 / 4) + LUT_OFFSET).astype(np.float32)
         self._rng = rng
-        x = np.linspace(0, 4, 4096)
+        x = np.clip((np.arange(65536) - LUT_OFFSET) / 4095 * 4, 0, 4)
         y = 1 - np.exp(-x * TONE_GAIN)  # soft highlight roll-off, then the sRGB curve of the ISP
         y = np.where(y <= 0.0031308, 12.92 * y, 1.055 * y ** (1 / 2.4) - 0.055)
         self._lut = np.round(255 * y).astype(np.uint8)
         self._lut_scale = 4095 / 4
-        self._wall_gain = (self._vignette * np.float32(self._lut_scale * look.led_power)).astype(np.float32)
+        lyy, lxx = np.mgrid[0 : self.lh, 0 : self.lw]
+        lr = np.hypot((lxx + 0.5) * self.f_div - w / 2, (lyy + 0.5) * self.f_div - h / 2) / f
+        self._wall_gain_low = ((np.cos(np.clip(lr, 0, 1.45)) ** 2) * self._lut_scale * look.led_power).astype(np.float32)
         self._socket_sign = 1.0 if cam == "cam0" else -1.0  # the sockets counter-rotate
         self._buf = np.empty((3, h * w), np.float32)
 
     def low_res_fields(self, view) -> np.ndarray:
-        """(4, lh, lw) fields v, cos, sin (of the material angle, before the socket turn) and light."""
+        """(3, lh, lw) fields at the traced resolution: v, the material angle around the tube (before the
+        socket's turn) and the LED light."""
         th_out, th_in, psi = float(view[0]), float(view[1]), float(view[2])
+        # turn the in-plane view to the bending direction: the image turns by -psi (camera y is -y)
+        c, s = np.float32(np.cos(psi)), np.float32(np.sin(psi))
+        xr = c * self._px - s * self._py
+        yr = s * self._px + c * self._py
+        side = self._side
+        gx = np.clip(xr / np.float32(self.f_div) + np.float32(side / 2 - 0.5), 0, side - 1.001)
+        gy = np.clip(yr / np.float32(self.f_div) + np.float32(side / 2 - 0.5), 0, side - 1.001)
+        x0, y0 = gx.astype(np.int32), gy.astype(np.int32)
+        ax, ay = gx - x0, gy - y0
+        # only the part of the traced square this turn looks at is blended
+        bx, by = int(x0.min()), int(y0.min())
+        bw, bh = int(x0.max()) + 2 - bx, int(y0.max()) + 2 - by
         g = np.radians(GRID_DEG)
         fi = np.interp(th_out, g, np.arange(len(g)))
         fj = np.interp(th_in, g, np.arange(len(g)))
         i0, j0 = min(int(fi), len(g) - 2), min(int(fj), len(g) - 2)
         wi, wj = fi - i0, fj - j0
-        block = self.grid[i0 : i0 + 2, j0 : j0 + 2].reshape(4, 5, -1)
-        weights = np.array([(1 - wi) * (1 - wj), (1 - wi) * wj, wi * (1 - wj), wi * wj], np.float32)
+        pairs = [(wk, self.grid[i, j, :, by : by + bh, bx : bx + bw])
+                 for wk, (i, j) in zip([(1 - wi) * (1 - wj), (1 - wi) * wj, wi * (1 - wj), wi * wj],
+                                       [(i0, j0), (i0, j0 + 1), (i0 + 1, j0), (i0 + 1, j0 + 1)]) if wk > 0]
         # a pixel shows the base where most of the weight says so (the edge moves smoothly between nodes);
         # its coordinates blend only the nodes that agree, so a base point never mixes with a wall point
-        on_base = block[:, 4]
-        base = np.tensordot(weights, on_base, 1) > 0.5
-        agree = weights[:, None] * (on_base == base[None])
-        m = np.einsum("kn,kcn->cn", agree, block[:, :4]) / np.maximum(agree.sum(0), 1e-6)
-        # turn the in-plane view to the bending direction: the image turns by -psi (camera y is -y)
-        c, s = np.cos(psi), np.sin(psi)
-        xr = c * self._px - s * self._py
-        yr = s * self._px + c * self._py
-        side = self._side
-        gx = np.clip(xr / self.f_div + side / 2 - 0.5, 0, side - 1.001)
-        gy = np.clip(yr / self.f_div + side / 2 - 0.5, 0, side - 1.001)
-        x0, y0 = gx.astype(np.int32), gy.astype(np.int32)
-        ax, ay = (gx - x0).astype(np.float32), (gy - y0).astype(np.float32)
-        flat = np.concatenate([m, base[None].astype(np.float32), self._rays])
-        i00 = y0 * side + x0
+        base = sum(np.float32(wk) * nd[4] for wk, nd in pairs) > 0.5
+        m = np.zeros((5, bh, bw), np.float32)
+        norm = np.zeros((bh, bw), np.float32)
+        for wk, nd in pairs:
+            agree = np.where((nd[4] > 0.5) == base, np.float32(wk), np.float32(0))
+            norm += agree
+            m[:4] += agree * nd[:4]
+        m[:4] /= np.maximum(norm, np.float32(1e-6))
+        m[4] = base
+        flat = m.reshape(5, -1)
+        i00 = (y0 - by) * bw + (x0 - bx)
         out = (flat[:, i00] * ((1 - ax) * (1 - ay)) + flat[:, i00 + 1] * (ax * (1 - ay))
-               + flat[:, i00 + side] * ((1 - ax) * ay) + flat[:, i00 + side + 1] * (ax * ay))
+               + flat[:, i00 + bw] * ((1 - ax) * ay) + flat[:, i00 + bw + 1] * (ax * ay))
         v, ca, sa, light = out[:4]
         on_base = out[4] > 0.5
         if on_base.any():
-            v, ca, sa, light = self._base_exact(th_out, th_in, out[5:, on_base], on_base, v, ca, sa, light)
+            rays = _camera_rays(xr[on_base], yr[on_base], _focal(self.width), self.build).T
+            v, ca, sa, light = self._base_exact(th_out, th_in, rays, on_base, v, ca, sa, light)
         # the angle around the tube in the material: plus the bending direction and the twist between
         # the point and the camera (outer segment over its part, then the inner segment)
         L, half = self.build.length_mm, self.build.length_mm / N_SEGMENTS
         tw_out, tw_in = float(view[3]), float(view[4])
         vv = np.clip(v, 0, L)
         twist = np.where(vv > half, tw_out * (L - vv) / half, tw_out + tw_in * (half - vv) / half)
-        turn = psi + twist
-        ct, st = np.cos(turn), np.sin(turn)
-        return np.stack([v, ca * ct - sa * st, sa * ct + ca * st, light]).reshape(4, self.lh, self.lw)
+        alpha = np.arctan2(sa, ca) + np.float32(psi) + twist
+        return np.stack([v, alpha, light]).astype(np.float32).reshape(3, self.lh, self.lw)
+
+    def _in_plane_pose(self, th_out: float, th_in: float):
+        """Camera axes and position for the in-plane shape, in closed form (what ``_Centreline`` builds)."""
+        b = self.build
+        rest = b.length_mm / N_SEGMENTS
+        R, p = np.eye(3), np.zeros(3)
+        for th in (th_in, th_out):
+            ln = rest * (1 + b.extension_per_rad * abs(th))
+            x = ln * (1 - np.cos(th)) / th if abs(th) > 1e-9 else 0.0
+            z = ln * np.sin(th) / th if abs(th) > 1e-9 else ln
+            p = p + R @ np.array([x, 0.0, z])
+            c, s = np.cos(th), np.sin(th)
+            R = R @ np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        T, N, Y = R[:, 2], R[:, 0], R[:, 1]
+        roll = np.radians(b.cam_roll_deg)
+        xc = np.cos(roll) * N - np.sin(roll) * Y
+        ox, oy = b.cam_offset_mm
+        return np.stack([xc, np.cross(-T, xc), -T], axis=1), p + ox * N + oy * Y
 
     def _base_exact(self, th_out, th_in, rays, on_base, v, ca, sa, light):
         """Where the grid says a pixel sees the base, intersect its ray with the base plane for this very
         shape: the far end moves continuously with the bend instead of jumping between grid nodes."""
-        basis, p0 = _camera_pose(_Centreline(in_plane_strains(th_out, th_in, self.build), self.build), self.build)
+        basis, p0 = self._in_plane_pose(th_out, th_in)
         d = basis @ (rays / np.linalg.norm(rays, axis=0))
         t = -p0[2] / np.minimum(d[2], -1e-6)
         x, y = p0[0] + t * d[0], p0[1] + t * d[1]
@@ -541,27 +587,24 @@ class CameraRenderer:
         h, w = self.height, self.width
         low = self.low_res_fields(view)
         v = low[0]
-        base = v < 0
         # the socket turns with the servo (counter-rotating sockets); base angles turn with it
-        a = np.radians(socket_deg) * self._socket_sign
-        ca, sa = low[1], low[2]
-        low[1] = np.where(base, ca * np.cos(a) + sa * np.sin(a), ca)
-        low[2] = np.where(base, sa * np.cos(a) - ca * np.sin(a), sa)
-        low[0] = np.interp(v, self.rows, np.arange(self._n_rows, dtype=np.float32))
-        full = upsample(low, self.f_div).reshape(4, -1)
-        col = np.arctan2(full[2], full[1])
-        col *= np.float32(ATLAS_COLUMNS / (2 * np.pi))
-        col += np.float32(ATLAS_COLUMNS)  # positive, so truncation is floor; the mask wraps (2^k columns)
-        col = col.astype(np.int32) & (ATLAS_COLUMNS - 1)
-        row = (full[0] + np.float32(0.5)).astype(np.int32)
-        np.clip(row, 0, self._n_rows - 1, out=row)
-        row *= ATLAS_COLUMNS
-        row += col
+        alpha = low[1] - np.where(v < 0, np.float32(np.radians(socket_deg) * self._socket_sign), 0)
+        # atlas column (plus whole turns, so truncation is floor; the bit mask wraps), row + 0.5 (rounds),
+        # and the LED light times vignette and exposure, all upsampled together
+        col = alpha * np.float32(ATLAS_COLUMNS / (2 * np.pi)) + np.float32(4 * ATLAS_COLUMNS)
+        rows = np.interp(v, self.rows, np.arange(self._n_rows, dtype=np.float32)) + np.float32(0.5)
+        lit = low[2] * self._wall_gain_low
+        full = upsample(np.stack([rows, col, lit]).astype(np.float32), self.f_div, angle=1,
+                        period=ATLAS_COLUMNS).reshape(3, -1)
+        col = full[1].astype(np.int32)
+        col &= ATLAS_COLUMNS - 1
+        row = full[0].astype(np.int32)  # in range: interpolated between in-range rows
+        row <<= ATLAS_SHIFT
+        row |= col
         tex = self._atlas[row]
         look = self.look
         k = np.float32(self._lut_scale)
-        wall = tex.real * full[3]
-        wall *= self._wall_gain
+        wall = tex.real * full[2]
         leak = tex.imag * self._vignette
         amb = np.asarray(look.ambient_rgb, np.float32) * np.float32(k * (look.ambient * flicker * 0.2 + flash * 2.0))
         buf = self._buf  # planar (3, h*w): contiguous per-channel passes are much faster than HxWx3
@@ -570,10 +613,12 @@ class CameraRenderer:
         for c in range(3):
             np.multiply(leak, amb[c], out=buf[c])
             buf[c] += wall
-        buf += self._noise[self._rng.integers(len(self._noise))]
-        np.clip(buf, 0, 4095, out=buf)
-        planes = self._lut[buf.astype(np.uint16)]
-        return np.stack([planes[0], planes[1], planes[2]], axis=-1).reshape(h, w, 3)
+        buf += self._noise[self._rng.integers(len(self._noise))]  # carries the LUT's offset (see __init__)
+        signal = buf.astype(np.uint16)
+        rgb = np.empty((h * w, 3), np.uint8)
+        for c in range(3):  # the tone curve, written straight into the interleaved frame
+            np.take(self._lut, signal[c], out=rgb[:, c])
+        return rgb.reshape(h, w, 3)
 
     def render_rest(self, bend_deg: float, socket_deg: float, **kw) -> np.ndarray:
         """A frame of the unloaded finger bent by ``bend_deg`` (total)."""
