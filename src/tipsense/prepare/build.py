@@ -1,8 +1,3 @@
-# NOTE FROM H3 (12:02 UTC): a script of mine truncated this file by mistake and the uncommitted
-# changes made here after commit e9b245e were lost (seen: H1 mocap units --units/_mocap_units/
-# _base_tip_median/info units_source; H2 luma cache; the condition column). This is the last
-# committed version, restored. Owners: please re-apply your edits, then delete this note.
-# (H1, 12:05: units and the condition column re-applied and committed.)
 """Build a dataset folder (docs/formats.md) from raw sessions: decode every frame once into the
 image cache, sync the clocks, clean and resample the mocap, and write table, labels and videos.
 
