@@ -152,7 +152,8 @@ def test_cli_run_bad_model_folder_exits_non_zero(clip, tmp_path):
     assert r.exit_code != 0 and "model.json" in r.output
 
 
-def test_cli_ctrl_c_flushes_and_exits_zero(run, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # Ctrl-C, or a service manager's stop
+def test_cli_ctrl_c_flushes_and_exits_zero(run, tmp_path, sig):
     # 40 frames one second apart: a file is played at its own rate, so the stream runs for 40 s
     # of wall time, far longer than any first inference on a loaded machine (the old 5 s clip at
     # 30 fps could play out, with every frame dropped, before the signal came: a flaky test).
@@ -164,7 +165,7 @@ def test_cli_ctrl_c_flushes_and_exits_zero(run, tmp_path):
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     first = p.stdout.readline()  # the first pose: the stream is running, the next frame is 1 s away
     assert json.loads(first)["frame"] == 0
-    p.send_signal(signal.SIGINT)
+    p.send_signal(sig)
     rest, err = p.communicate(timeout=30)
     assert p.returncode == 0, err
     recs = read_jsonl(first + rest)
