@@ -171,3 +171,17 @@ def test_mocap_covering_little_of_the_video_warns_and_records_it(take, tmp_path)
     assert "warning: take take_x: video and mocap overlap for" in res.output
     warnings = json.loads((out / "meta" / "info.json").read_text())["sessions"]["take_x"]["warnings"]
     assert any("overlap" in w for w in warnings)
+
+
+def test_demo_report_shows_each_takes_sync_error_from_prepare(tiny_study, tmp_path):
+    from tipsense.demo_report import _study_rows
+
+    for sid in ("s000", "s001"):
+        (tmp_path / "study" / sid / "truth").mkdir(parents=True)
+        shutil.copy(tiny_study / sid / "truth" / "truth.json", tmp_path / "study" / sid / "truth")
+    true = json.loads((tiny_study / "s000" / "truth" / "truth.json").read_text())["mocap_to_host_s"]
+    prep = {"sessions": {"s000": {"mocap_to_host_s": true + 0.0012, "truth_error_ms": 1.2, "method": "flash+refine",
+                                  "confidence": 0.93, "frames": {"valid": 10, "total": 12}}}}
+    rows = {r[0]: r for r in _study_rows(tmp_path, prep)}
+    assert rows["s000"][8] == 1.2 and rows["s000"][9] == "flash+refine, 0.93" and rows["s000"][10] == "10/12"
+    assert rows["s001"][8] == "" and rows["s001"][7] == ""  # not prepared: nothing claimed

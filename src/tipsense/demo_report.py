@@ -81,11 +81,16 @@ def _study_rows(out: Path, prep: dict) -> list[list[object]]:
         got = sessions.get(name, {})
         found = got.get("mocap_to_host_s")
         frames = got.get("frames", {})
+        # prepare's own per-take error against the truth (the same subtraction, done once there).
+        err_ms = got.get("truth_error_ms")
+        if err_ms is None and found is not None:
+            err_ms = (found - truth["mocap_to_host_s"]) * 1000
         rows.append([
             name, truth["build"]["name"], round(sess["wear"], 2), round(look["ambient"], 2),
             round(look["mains_hz"], 2), sess["length_units"], round(truth["mocap_to_host_s"], 4),
             "" if found is None else round(found, 4),
-            "" if found is None else round((found - truth["mocap_to_host_s"]) * 1000, 1),
+            "" if err_ms is None else round(err_ms, 1),
+            "" if found is None else f"{got.get('method', '?')}, {got.get('confidence', 0):.2f}",
             f"{frames.get('valid', '?')}/{frames.get('total', '?')}",
         ])
     return rows
@@ -110,7 +115,7 @@ def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Pa
         "which `prepare` never reads; here it lets us check the flash synchronisation."
     )
     doc.table(["take", "build", "wear", "room light", "mains (Hz)", "mocap units", "true offset (s)",
-               "recovered (s)", "error (ms)", "valid frames"], _study_rows(out, summary["prepare"]))
+               "recovered (s)", "sync error (ms)", "sync method, confidence", "valid frames"], _study_rows(out, summary["prepare"]))
     fr = summary["prepare"].get("frames", {})
     if fr:
         reasons = ", ".join(f"{n} {why}" for why, n in fr.get("invalid", {}).items())
