@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -61,6 +62,29 @@ def test_cli_servo_history_without_servo_log_is_one_line(tmp_path):
     assert r.returncode != 0 and r.stdout == ""
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert str(p) in r.stderr and "servo_deg" in r.stderr
+
+
+def test_cli_baseline_on_a_runs_split(ds_path, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    split = {"schema": D.SPLIT_SCHEMA, "kind": "trajectory", "seed": 7, "camera": "cam0",
+             "train": ["s000", "s001", "s002"], "val": ["s003"], "test": ["s004"]}
+    (run / "split.json").write_text(json.dumps(split))
+    cli = Path(sys.executable).with_name("tipsense")
+    r = subprocess.run([str(cli), "baseline", str(ds_path), "--method", "mean", "--run", str(run), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    obj = json.loads(r.stdout.strip().splitlines()[-1])
+    ds = D.open_dataset(ds_path)
+    assert list(obj["per_trajectory"]) == ["s004"]
+    assert obj["n_frames"] == int((ds.frames["trajectory"] == "s004").sum())
+
+
+@pytest.mark.parametrize("method, split, message", [("nearest", "trajectory", "unknown baseline"),
+                                                    ("mean", "random", "unknown split")])
+def test_unknown_method_or_split_is_an_input_error(ds_path, method, split, message):
+    with pytest.raises(InputError, match=message):
+        evaluate_baseline(method, ds_path, split=split)
 
 
 def test_servo_history_features_are_causal():

@@ -226,6 +226,10 @@ def evaluate_baseline(method: str, dataset: str | Path, *, split: str | dict = "
 
     ``split`` is a split kind (made exactly as `train` makes it with this seed) or a split.json object.
     """
+    if method not in BASELINES:
+        raise InputError(None, f"unknown baseline {method!r}; choose one of {', '.join(BASELINES)}")
+    if isinstance(split, str) and split not in D.SPLITS:
+        raise InputError(None, f"unknown split {split!r}; choose one of {', '.join(D.SPLITS)}")
     ds = D.open_dataset(dataset, camera=camera)
     split_obj = D.make_split(ds, split, seed=seed) if isinstance(split, str) else split
     tr, te = D.split_rows(ds, split_obj, "train"), D.split_rows(ds, split_obj, part)

@@ -90,11 +90,16 @@ def baseline(
     split: str = typer.Option("trajectory", help="Split kind, made as `train` makes it with --seed."),
     seed: int = typer.Option(0, help="Split seed."),
     camera: str = typer.Option("cam0", help="Camera whose frames to use."),
+    run: Path = typer.Option(None, "--run", help="Use this run folder's split.json (the takes a trained model was judged on) instead of --split/--seed."),
     json_out: bool = typer.Option(False, "--json", help="Print the metrics as one JSON object (last line)."),
 ):
     """A non-network baseline on the same split and metrics as `evaluate`."""
     from ..baselines import evaluate_baseline
 
+    if run is not None:
+        from ..data import read_split
+
+        split = read_split(run / "split.json")
     r = evaluate_baseline(method, dataset, split=split, seed=seed, camera=camera)
     if json_out:
         print_json(r)
