@@ -31,9 +31,10 @@ def moving_frames(n: int, size: tuple[int, int] = (W, H), seed: int = 0) -> np.n
     return out
 
 
-def encode_clip(path: Path, frames: np.ndarray, *, fps: int = FPS, t0: float = 0.5) -> Path:
-    """H.264 MP4 with each frame's pts = t0 + i / fps (host-clock seconds), as the rig writes."""
+def encode_clip(path: Path, frames: np.ndarray, *, fps: int = FPS, t0: float = 0.5, times=None) -> Path:
+    """H.264 MP4 with each frame's pts = t0 + i / fps (or ``times[i]``; host-clock seconds), as the rig writes."""
     h, w = frames.shape[1:3]
+    times = t0 + np.arange(len(frames)) / fps if times is None else np.asarray(times, np.float64)
     with av.open(str(path), "w", format="mp4") as c:
         s = c.add_stream("libx264", rate=fps)
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
@@ -41,7 +42,7 @@ def encode_clip(path: Path, frames: np.ndarray, *, fps: int = FPS, t0: float = 0
         s.options = {"crf": "18", "preset": "ultrafast"}
         for i, img in enumerate(frames):
             f = av.VideoFrame.from_ndarray(img, format="rgb24")
-            f.pts, f.time_base = round((t0 + i / fps) * 90000), s.time_base
+            f.pts, f.time_base = round(times[i] * 90000), s.time_base
             for p in s.encode(f):
                 c.mux(p)
         for p in s.encode():
@@ -106,7 +107,7 @@ def trained_run(tmp_path_factory, study: Path) -> Path:
 def trained_tipnet(tmp_path_factory, study: Path) -> Path:
     """TipNet (both cameras, the servo angle, GRU, orientation) trained on the tiny study's one
     training take with the trajectory split (test take s001, never seen), once per process: about
-    10 s on one core, enough to track the bend far better than the training mean does."""
+    20 s on one core, enough to track the bend far better than the training mean does."""
     key = (str(study), "tipnet")
     if key not in _TRAINED:
         from tipsense.train import train
@@ -120,7 +121,7 @@ def trained_tipnet(tmp_path_factory, study: Path) -> Path:
 
 # ------------------------------------------------------------------------------------ TipNet
 TIPNET_INPUT = (40, 30)  # luma of a 160x120 camera reduced by 4, as prepare caches it
-TIPNET_EPOCHS = 30
+TIPNET_EPOCHS = 60
 
 
 def luma_clip(path: Path, size: tuple[int, int] = TIPNET_INPUT) -> np.ndarray:

@@ -207,3 +207,165 @@ def test_estimator_equals_evaluation_on_the_same_frames(tmp_path_factory, tiny_s
             np.testing.assert_allclose(rt.estimate_batch(picked), want, atol=1e-3, rtol=0)
     # ...and the model has learned: predictions follow the truth.
     assert np.corrcoef(df["x"], df["px"])[0, 1] > 0.9
+
+
+# ------------------------------------------------------------------------------------ TipNet
+import av  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from tipsense.postprocess import quaternion_from_matrix  # noqa: E402
+
+N_SEQ = 12
+
+
+@pytest.fixture(scope="module")
+def two_cameras(tmp_path_factory):
+    """Two 160x120 H.264 clips (the second camera sees the disc run the other way), decoded to
+    av.VideoFrames as the live path gets them, and their luma as prepare caches it."""
+    from deploy_helpers import encode_clip, luma_clip
+
+    d = tmp_path_factory.mktemp("two_cams")
+    clips = [encode_clip(d / "cam0.mp4", moving_frames(N_SEQ, seed=0)),
+             encode_clip(d / "cam1.mp4", moving_frames(N_SEQ, seed=1)[::-1].copy(), t0=0.511)]
+    decoded = []
+    for clip in clips:
+        with av.open(str(clip)) as c:
+            decoded.append(list(c.decode(video=0)))
+    return decoded, np.stack([luma_clip(c) for c in clips], axis=1)  # frames per camera, (n, 2, h, w)
+
+
+@pytest.fixture(scope="module")
+def tipnet_run(tmp_path_factory, two_cameras):
+    from deploy_helpers import make_tipnet_folder
+
+    return make_tipnet_folder(tmp_path_factory.mktemp("tipnet") / "run", two_cameras[1].reshape(-1, 30, 40))
+
+
+SERVO = np.linspace(0.0, 75.0, N_SEQ)
+VALID = np.arange(N_SEQ) != 5  # frame 5 must not update the state (a flash, an unpaired camera)
+
+
+def window_reference(run, luma):
+    """What training and evaluation compute: the whole window through TipNet.forward, causally."""
+    model, _ = load_model(run)
+    x = torch.from_numpy(luma[None]).float() / 255.0
+    with torch.no_grad():
+        pos, rot, _ = model(x, torch.tensor(SERVO[None], dtype=torch.float32), torch.from_numpy(VALID[None]))
+    return pos[0].numpy(), rot[0].numpy()
+
+
+def run_stream(est, frames_by_camera):
+    out = []
+    for k, pair in enumerate(zip(*frames_by_camera)):
+        e = est.estimate(pair, t=k / 30, servo_deg=SERVO[k], valid=bool(VALID[k]))
+        assert e.valid == bool(VALID[k]) and e.latency_ms >= e.inference_ms > 0 and e.preprocess_ms > 0
+        out.append(np.r_[e.xyz, e.quat])
+    return np.array(out)
+
+
+def test_tipnet_stream_keeps_state_and_equals_the_window_forward(tipnet_run, two_cameras):
+    frames, luma = two_cameras
+    want_pos, want_rot = window_reference(tipnet_run, luma)
+    with TipEstimator.load(tipnet_run) as est:
+        assert est.is_sequence and est.cameras == ["cam0", "cam1"] and est.uses_servo and est.backend == "torch"
+        got = run_stream(est, frames)
+        np.testing.assert_allclose(got[:, :3], want_pos, atol=1e-4, rtol=0)
+        want_q = Rotation.from_matrix(want_rot).as_quat()
+        want_q *= np.sign(want_q[:, 3:])  # qw >= 0, as the estimator reports it
+        np.testing.assert_allclose(got[:, 3:], want_q, atol=1e-5)
+        np.testing.assert_allclose(np.linalg.norm(got[:, 3:], axis=1), 1.0, atol=1e-9)
+        # The past matters: without reset() the same frame gives another answer; after reset() the first.
+        again = est.estimate((frames[0][0], frames[1][0]), servo_deg=SERVO[0])
+        assert np.abs(again.xyz - got[0, :3]).max() > 1e-4
+        est.reset()
+        np.testing.assert_allclose(est.estimate((frames[0][0], frames[1][0]), servo_deg=SERVO[0]).xyz, got[0, :3], atol=1e-6)
+        # The servo angle is an input: another angle, another position.
+        est.reset()
+        other = est.estimate((frames[0][0], frames[1][0]), servo_deg=SERVO[0] + 40)
+        assert np.abs(other.xyz - got[0, :3]).max() > 1e-4
+        # Numpy frames work too: grey at the input size is used as is (the dataset's luma cache).
+        est.reset()
+        cached = est.estimate((luma[0, 0], luma[0, 1]), servo_deg=SERVO[0])
+        np.testing.assert_allclose(cached.xyz, got[0, :3], atol=1e-6)
+        est.reset()
+        rgb = est.estimate((frames[0][0].to_ndarray(format="rgb24"), frames[1][0].to_ndarray(format="rgb24")), servo_deg=SERVO[0])
+        assert np.abs(rgb.xyz - got[0, :3]).max() < 0.5  # RGB -> luma is close to the decoder's luma, not equal
+
+
+def test_tipnet_onnxruntime_from_folder_and_file_match_torch(tipnet_run, two_cameras, tmp_path):
+    from tipsense.export import export_onnx
+
+    frames, _ = two_cameras
+    with TipEstimator.load(tipnet_run) as pt:
+        ref = run_stream(pt, frames)
+    onnx_file = export_onnx(tipnet_run, tmp_path / "tipnet.onnx")
+    for est in (TipEstimator.load(tipnet_run, backend="onnxruntime", threads=1), TipEstimator.load(onnx_file, threads=1)):
+        with est:
+            assert est.backend == "onnxruntime" and est.cameras == ["cam0", "cam1"] and est.uses_servo
+            got = run_stream(est, frames)
+        np.testing.assert_allclose(got[:, :3], ref[:, :3], atol=1e-3, rtol=0)
+        np.testing.assert_allclose(got[:, 3:], ref[:, 3:], atol=1e-4, rtol=0)
+    assert np.ptp(ref, axis=0).max() > 1e-2
+
+
+@pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
+def test_tipnet_bad_calls_are_clear_input_errors(tipnet_run, two_cameras, backend):
+    frames, _ = two_cameras
+    pair = (frames[0][0], frames[1][0])
+    with TipEstimator.load(tipnet_run, backend=backend, threads=1) as est:
+        with pytest.raises(InputError, match=r"reads 2 camera\(s\) \(cam0, cam1\).*got 1 frame"):
+            est.estimate(frames[0][0], servo_deg=10.0)
+        with pytest.raises(InputError, match="got 3 frame"):
+            est.estimate((*pair, frames[0][1]), servo_deg=10.0)
+        with pytest.raises(InputError, match="trained with the servo angle: pass servo_deg"):
+            est.estimate(pair)
+        with pytest.raises(InputError, match="finite"):
+            est.estimate(pair, servo_deg=float("nan"))
+        with pytest.raises(InputError, match="number of degrees"):
+            est.estimate(pair, servo_deg="north")
+        with pytest.raises(InputError, match="camera cam1: a frame must be uint8"):
+            est.estimate((frames[0][0], np.zeros((120, 160, 3), np.float32)), servo_deg=10.0)
+        with pytest.raises(InputError, match="camera cam0: a frame must be an av.VideoFrame or a numpy"):
+            est.estimate(([[1, 2]], frames[1][0]), servo_deg=10.0)
+        with pytest.raises(TipsenseError, match="frame by frame|once per frame"):
+            est.estimate_batch([pair])
+        assert np.isfinite(est.estimate(pair, servo_deg=10.0).xyz).all()  # still usable after the errors
+
+
+def test_vision_only_single_camera_tipnet_takes_one_frame_and_ignores_servo(tmp_path, two_cameras):
+    from deploy_helpers import make_tipnet_folder
+
+    frames, luma = two_cameras
+    run = make_tipnet_folder(tmp_path / "solo", luma[:, 0], cameras=("cam0",), servo=False, orientation=False)
+    with TipEstimator.load(run) as est:
+        assert est.cameras == ["cam0"] and not est.uses_servo and not est.has_orientation
+        a = est.estimate(frames[0][0])
+        est.reset()
+        b = est.estimate((frames[0][0],), servo_deg=33.0)  # a tuple of one; the angle is not an input here
+    np.testing.assert_allclose(a.xyz, b.xyz, atol=1e-6)
+    assert a.quat is None and a.qw is None
+
+
+def test_simplecnn_accepts_the_decoders_frame_and_a_tuple_of_one(run, two_cameras):
+    frames, _ = two_cameras
+    rgb = frames[0][3].to_ndarray(format="rgb24")
+    with TipEstimator.load(run) as est:
+        ref = est.estimate(rgb).xyz
+        np.testing.assert_allclose(est.estimate(frames[0][3]).xyz, ref, atol=1e-6)
+        np.testing.assert_allclose(est.estimate((rgb,)).xyz, ref, atol=1e-6)
+        assert est.estimate(rgb).quat is None
+        with pytest.raises(InputError, match=r"reads 1 camera\(s\)"):
+            est.estimate((rgb, rgb))
+
+
+def test_quaternion_from_matrix_matches_scipy_everywhere_including_half_turns():
+    rots = Rotation.concatenate([Rotation.random(500, random_state=0), Rotation.identity(1),
+                                 Rotation.from_euler("x", [[180.0], [-179.99]], degrees=True),
+                                 Rotation.from_euler("y", [[180.0]], degrees=True), Rotation.from_euler("z", [[180.0]], degrees=True)])
+    for r in rots:
+        q = np.array(quaternion_from_matrix(r.as_matrix()))
+        want = r.as_quat()
+        want = -want if want[3] < 0 else want
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        # A half turn has qw = 0, where q and -q both qualify: compare rotations, not signs.
+        assert np.allclose(q, want, atol=1e-9) or (abs(want[3]) < 1e-9 and np.allclose(q, -want, atol=1e-9))

@@ -2,6 +2,13 @@
 a TipEstimator, and one record per frame goes to stdout (JSON lines), a CSV / JSON-lines file, UDP
 datagrams or a ROS 2 topic.
 
+A two-camera model (TipNet) takes one source per camera: the first drives the stream, and each of
+its frames is paired with the other camera's frame nearest in time (within half a frame, as
+``tipsense.sequences`` pairs them for training; further apart, the estimate is made but marked
+invalid and does not update the model's state). A model trained with the servo angle reads it from
+a servo log (``present_deg`` interpolated at the frame's time) or from UDP datagrams the controller
+sends (see docs/formats.md, "Servo angles over UDP").
+
 Real time means never falling behind: a capture thread reads the source at its own rate into a
 one-slot buffer and the estimator always takes the newest frame; a frame overwritten before it was
 estimated is dropped and counted. ``fast=True`` (files only) instead hands over every frame as
@@ -12,8 +19,10 @@ normally.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
+import math
 import re
 import shlex
 import shutil
@@ -57,6 +66,8 @@ class _AvSource:
         self.times = times  # capture times from a pts file, for raw H.264 that carries none
         self.container = None
         self.fps: float | None = None
+        # True: hand over the decoder's av.VideoFrame (TipNet reads its luma plane; no RGB conversion).
+        self.raw = False
 
     def open(self) -> None:
         import av
@@ -89,7 +100,7 @@ class _AvSource:
                     t = time.time()
                 else:
                     t = float(f.time)
-                yield Frame(index, t, f.to_ndarray(format="rgb24"), time.perf_counter())
+                yield Frame(index, t, f if self.raw else f.to_ndarray(format="rgb24"), time.perf_counter())
                 index += 1
 
     def close(self) -> None:
@@ -250,18 +261,19 @@ class _FileSink:
     """CSV (``.csv``) or JSON lines (anything else), written to a temporary sibling and renamed into
     place when the run ends (also on Ctrl-C), so a failed run leaves no half file."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, fields: tuple[str, ...] = FIELDS):
         self.path = path
+        self.fields = fields
         self.csv = path.suffix.lower() == ".csv"
         self._cm = atomic_file(path)
         self._tmp = self._cm.__enter__()
         self._f = open(self._tmp, "w", encoding="utf-8", newline="")
         if self.csv:
-            self._f.write(",".join(FIELDS) + "\n")
+            self._f.write(",".join(fields) + "\n")
 
     def write(self, rec: dict) -> None:
         if self.csv:
-            self._f.write(",".join(repr(rec[k]) if isinstance(rec[k], float) else str(rec[k]) for k in FIELDS) + "\n")
+            self._f.write(",".join(repr(rec[k]) if isinstance(rec[k], float) else str(rec[k]) for k in self.fields) + "\n")
         else:
             self._f.write(json.dumps(rec) + "\n")
 
@@ -363,20 +375,186 @@ class _Ros2Sink:
         self.node.destroy_node()
 
 
-def make_sink(out: str):
+def make_sink(out: str, fields: tuple[str, ...] = FIELDS):
+    """``fields``: the CSV columns (JSON outputs write every key of a record)."""
     if out == "-":
         return _StdoutSink()
     check_not_url_typo(out)
     if out.startswith("udp://"):
         return _UdpSink(out)
-    return _FileSink(Path(out))
+    return _FileSink(Path(out), fields)
+
+
+# ---------------------------------------------------------------- a second camera
+
+
+class PartnerBuffer:
+    """The recent frames of a camera that follows the primary one, for pairing in time.
+
+    ``drop=True`` (live, or a file played at its rate) keeps the newest ``keep`` frames;
+    ``drop=False`` (files with ``fast``) makes the producer wait while full, so no frame is lost.
+    """
+
+    def __init__(self, *, drop: bool, keep: int = 16):
+        self.drop, self.keep = drop, keep
+        self._frames: collections.deque[Frame] = collections.deque()
+        self._closed = False
+        self._cond = threading.Condition()
+
+    def put(self, item: Frame) -> None:
+        with self._cond:
+            if self.drop:
+                if len(self._frames) >= self.keep:
+                    self._frames.popleft()
+            else:
+                while len(self._frames) >= self.keep and not self._closed:
+                    self._cond.wait()
+            self._frames.append(item)
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def nearest(self, t: float, *, wait_s: float) -> Frame | None:
+        """The buffered frame nearest in time to ``t`` (the earlier one on a tie, as
+        ``sequences._pair``), None if the camera has delivered none. While every frame so far is
+        older than ``t`` and the source goes on, waits up to ``wait_s`` for a later one."""
+        deadline = time.perf_counter() + wait_s
+        frames = self._frames
+        with self._cond:
+            while True:
+                # A frame farther from t than the next one is farther from every later t too.
+                while len(frames) >= 2 and abs(frames[1].t - t) < abs(frames[0].t - t):
+                    frames.popleft()
+                    self._cond.notify_all()
+                if (frames and frames[-1].t >= t) or self._closed:
+                    break
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                self._cond.wait(min(remaining, 0.2))
+            return frames[0] if frames else None
+
+
+# ---------------------------------------------------------------- servo angle inputs
+
+
+class ServoLog:
+    """A servo log file (t, goal_deg, present_deg): ``present_deg`` linearly interpolated at a
+    frame's time, held at the first / last sample outside the log, as training holds gaps."""
+
+    def __init__(self, path: str | Path):
+        from .io.servo import read_servo
+
+        log = read_servo(path)
+        self.spec = str(path)
+        self.t, self.deg = log["t"].to_numpy(), log["present_deg"].to_numpy()
+
+    def at(self, t: float) -> float | None:
+        return float(np.interp(t, self.t, self.deg))
+
+    def close(self) -> None:
+        pass
+
+
+def parse_servo_udp(url: str) -> tuple[str, int]:
+    """``udp://HOST:PORT`` or ``udp://:PORT`` (localhost) -> the address to listen on."""
+    m = re.fullmatch(r"udp://(\[[^\]]+\]|[^:/]*):(\d+)", url)
+    if not m:
+        raise TipsenseError(f"--servo {url!r}: a servo address is udp://HOST:PORT or udp://:PORT (localhost)")
+    host, port = m.group(1).strip("[]") or "127.0.0.1", int(m.group(2))
+    if not 0 < port < 65536:
+        raise TipsenseError(f"--servo {url!r}: port must be 1..65535")
+    return host, port
+
+
+class UdpServo:
+    """Servo angles the controller sends as UDP datagrams of text lines, ``ANGLE`` or ``T ANGLE``
+    (degrees; T, host-clock seconds, is accepted and ignored): the newest angle is used for each frame.
+    Listens on the given address only (localhost unless told otherwise); a datagram that is not such
+    a line is counted in ``bad`` and ignored, so a confused sender cannot stop the robot's loop."""
+
+    def __init__(self, url: str):
+        host, port = parse_servo_udp(url)
+        self.spec = url
+        try:
+            infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        except (socket.gaierror, UnicodeError) as e:
+            raise TipsenseError(f"--servo {url}: cannot resolve host {host!r}: {getattr(e, 'strerror', e)}") from None
+        family, kind, proto, _, addr = infos[0]
+        self.sock = socket.socket(family, kind, proto)
+        try:
+            self.sock.bind(addr)
+        except OSError as e:
+            self.sock.close()
+            raise TipsenseError(f"--servo {url}: cannot listen there: {e.strerror or e}") from None
+        self.sock.settimeout(0.2)
+        self.latest: float | None = None
+        self.received = self.bad = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._receive, daemon=True)
+        self._thread.start()
+
+    @property
+    def address(self) -> tuple:
+        return self.sock.getsockname()
+
+    @staticmethod
+    def parse(datagram: bytes) -> float | None:
+        """The angle of the last line of a datagram, or None if it is not ``ANGLE`` / ``T ANGLE``."""
+        try:
+            lines = datagram.decode("ascii").strip().splitlines()
+            parts = lines[-1].split() if lines else []
+            value = float(parts[-1]) if 1 <= len(parts) <= 2 else math.nan
+            if len(parts) == 2:
+                float(parts[0])
+        except (UnicodeDecodeError, ValueError):
+            return None
+        return value if math.isfinite(value) else None
+
+    def _receive(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return  # socket closed
+            value = self.parse(data)
+            if value is None:
+                self.bad += 1
+            else:
+                self.latest, self.received = value, self.received + 1
+
+    def at(self, t: float) -> float | None:
+        return self.latest
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.sock.close()
+
+
+def open_servo(spec: str):
+    """A servo input for ``--servo``: a log file, or ``udp://...`` to listen for the controller."""
+    if spec.startswith("udp://"):
+        return UdpServo(spec)
+    if _URL_LIKE.match(spec):
+        raise TipsenseError(f"--servo {spec!r}: not a file name and not a UDP address; a servo address is "
+                            "written udp://HOST:PORT (lower-case, two slashes)")
+    return ServoLog(spec)
 
 
 # ---------------------------------------------------------------- the loop
 
 
-def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fast: bool, reopen_s: float) -> None:
+def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fast: bool, reopen_s: float,
+             pace: dict | None = None) -> None:
     """Capture thread: read frames into ``slot``; pace files at their own rate unless ``fast``.
+    ``pace`` is shared by the sources of one run: the first frame of any of them sets the origin,
+    so files of several cameras play in step on their common (host) clock.
 
     A live source that stops delivering (stream ended, device unplugged, pipeline died) is
     reopened every half second; the run gives up when no frame has come for ``reopen_s``.
@@ -398,7 +576,8 @@ def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fa
                     lost_since = None
                     if not source.live and not fast:
                         if start_wall is None:
-                            start_wall, start_t = time.perf_counter(), fr.t
+                            start_wall, start_t = (pace if pace is not None else {}).setdefault(
+                                "origin", (time.perf_counter(), fr.t))
                         delay = start_wall + (fr.t - start_t) - time.perf_counter()
                         if delay > 0:
                             stop.wait(delay)
@@ -460,6 +639,68 @@ def _stop_between_frames(stop: threading.Event, requested: dict):
         restore()
 
 
+def _open_sources(sources: list, size: tuple[int, int] | None) -> list:
+    """Open every source (a spec for :func:`open_source`, or an opened source object); on a failure
+    the ones already opened are closed again."""
+    opened = []
+    try:
+        for spec in sources:
+            opened.append(open_source(spec, size=size) if isinstance(spec, str) else spec)
+    except BaseException:
+        for src in opened:
+            src.close()
+        raise
+    return opened
+
+
+def _check_inputs(est, n_sources: int, servo) -> str | None:
+    """TipsenseError unless the sources and servo input fit the model; returns a note for stderr."""
+    if n_sources != len(est.cameras):
+        raise TipsenseError(f"this model reads {len(est.cameras)} camera(s) ({', '.join(est.cameras)}): give --source "
+                            f"once per camera, in that order (got {n_sources})")
+    if est.uses_servo and servo is None:
+        raise TipsenseError("this model was trained with the servo angle: give --servo FILE (a servo log) or "
+                            "--servo udp://HOST:PORT (angles from the controller)")
+    if servo is not None and not est.uses_servo:
+        return f"note: the model does not use the servo angle; --servo {getattr(servo, 'spec', servo)} is ignored"
+    return None
+
+
+def _fields(est) -> tuple[str, ...]:
+    if not est.is_sequence:
+        return FIELDS
+    quat = ("qx", "qy", "qz", "qw") if est.has_orientation else ()
+    return ("t", "frame", "x", "y", "z", *quat, "valid", "latency_ms")
+
+
+def _record(est, fr: Frame, e, reason: str | None) -> dict:
+    rec = {"t": fr.t, "frame": fr.index, "x": e.x, "y": e.y, "z": e.z}
+    if est.is_sequence:
+        if est.has_orientation:
+            rec.update(qx=e.qx, qy=e.qy, qz=e.qz, qw=e.qw)
+        rec["valid"] = e.valid
+        if reason:
+            rec["reason"] = reason
+    rec["latency_ms"] = (time.perf_counter() - fr.captured) * 1e3
+    return rec
+
+
+def _partner_frames(fr: Frame, cameras: list[str], partners: list[PartnerBuffer], *, tolerance: float,
+                    wait_s: float) -> tuple[list | None, str | None]:
+    """The primary frame's image and, per other camera, its nearest frame's; a reason when one is
+    further than ``tolerance`` in time. None when a camera has delivered no frame yet."""
+    images, reason = [fr.image], None
+    for cam, buf in zip(cameras, partners):
+        other = buf.nearest(fr.t, wait_s=wait_s)
+        if other is None:
+            return None, None
+        images.append(other.image)
+        dt = abs(other.t - fr.t)
+        if not dt <= tolerance:  # NaN times pair with nothing
+            reason = f"{cam} frame {other.index} is {dt * 1e3:.0f} ms away (more than half a frame)"
+    return images, reason
+
+
 def run_live(
     model,
     source,
@@ -473,94 +714,140 @@ def run_live(
     reopen_s: float = 10.0,
     max_frames: int | None = None,
     size: tuple[int, int] | None = None,
+    servo=None,
 ) -> dict[str, Any]:
-    """Stream tip positions for ``source`` (a spec for :func:`open_source`, or an opened source
-    object) through ``model`` (a model folder, an .onnx file or a loaded TipEstimator) to every
-    output in ``out``. Returns run statistics: frames (estimated),
-    dropped (overwritten before estimation), corrupt (unreadable frames skipped), reopened,
-    interrupted (Ctrl-C), seconds, fps."""
+    """Stream tip poses for ``source`` through ``model`` (a model folder, an .onnx file or a loaded
+    TipEstimator) to every output in ``out``. ``source`` is a spec for :func:`open_source` or an
+    opened source object, or a list of them, one per camera of the model (its ``cameras`` order);
+    ``servo`` a servo log file or ``udp://HOST:PORT`` (see :class:`UdpServo`), or an opened servo
+    input (``at(t) -> degrees | None``, ``close()``), closed with the run. Returns run
+    statistics: frames (estimated), dropped (overwritten before estimation), corrupt (unreadable
+    frames skipped), reopened, interrupted (Ctrl-C), seconds, fps; with several cameras also
+    unpaired (estimates marked invalid: no partner frame within half a frame) and no_partner
+    (frames skipped before the other camera's first frame); with a servo input no_servo (frames
+    skipped before the first UDP angle)."""
     from .estimator import TipEstimator
 
     outs = [out] if isinstance(out, str) else list(out)
+    specs = list(source) if isinstance(source, (list, tuple)) else [source]
     owns_estimator = not isinstance(model, TipEstimator)
     est = TipEstimator.load(model, backend=backend, threads=threads, postprocess=postprocess) if owns_estimator else model
     sinks: list = []
-    src = None
+    srcs: list = []
+    servo_in = None
     try:
+        note = _check_inputs(est, len(specs), servo)
+        if note:
+            print(note, file=sys.stderr)
         for o in outs:  # validate every output before any frame is read
-            sinks.append(make_sink(o))
+            sinks.append(make_sink(o, _fields(est)))
         if ros2:
             sinks.append(_Ros2Sink(ros2))
-        if isinstance(source, str):
-            src = open_source(source, size=size)
-        else:  # an already opened source object (open/frames/close/live), e.g. a custom camera
-            src, source = source, getattr(source, "spec", type(source).__name__)
+        srcs = _open_sources(specs, size)
+        if servo is not None and est.uses_servo:
+            servo_in = open_servo(servo) if isinstance(servo, str) else servo
     except BaseException:
         for s in sinks:
             s.close(ok=False)
+        for src in srcs:
+            src.close()
         if owns_estimator:
             est.close()
         raise
+    names = [sp if isinstance(sp, str) else getattr(sp, "spec", type(sp).__name__) for sp in specs]
+    if est.is_sequence:
+        for src in srcs:
+            if hasattr(src, "raw"):
+                src.raw = True  # hand TipNet the decoder's frames: its luma path needs no RGB
 
     backend_name = est.backend
-    slot = LatestSlot(drop=not (fast and not src.live))
+    primary = srcs[0]
+    slot = LatestSlot(drop=not (fast and not primary.live))
+    partners = [PartnerBuffer(drop=not (fast and not src.live)) for src in srcs[1:]]
     stop = threading.Event()
-    state = {"captured": 0, "corrupt": 0, "reopened": 0, "error": None}
-    thread = threading.Thread(
-        target=_capture, args=(src, slot, stop, state), kwargs={"fast": fast, "reopen_s": reopen_s}, daemon=True
-    )
-    frames, bad_frames, interrupted, ok = 0, 0, False, False
+    pace: dict = {}
+    states = [{"captured": 0, "corrupt": 0, "reopened": 0, "error": None} for _ in srcs]
+    threads_ = [
+        threading.Thread(target=_capture, args=(src, buf, stop, st), daemon=True,
+                         kwargs={"fast": fast, "reopen_s": reopen_s, "pace": pace})
+        for src, buf, st in zip(srcs, [slot, *partners], states)
+    ]
+    period = 1.0 / (primary.fps or 30.0)
+    tolerance = 0.5 * period
+    # Files with --fast wait for the partner frame however long decoding takes; a live camera's
+    # partner arrives within about a frame or not at all.
+    wait_s = math.inf if (fast and not any(src.live for src in srcs)) else 2 * period
+    frames, bad_frames, unpaired, no_partner, no_servo, interrupted, ok = 0, 0, 0, 0, 0, False, False
     requested: dict = {}
     t_start = time.perf_counter()
-    thread.start()
+    for th in threads_:
+        th.start()
     try:
         with _stop_between_frames(stop, requested):
             while max_frames is None or frames < max_frames:
                 fr = slot.get()
                 if fr is None or requested:
                     break
+                images, reason = _partner_frames(fr, est.cameras[1:], partners, tolerance=tolerance, wait_s=wait_s)
+                if images is None:
+                    no_partner += 1
+                    continue
+                servo_deg = servo_in.at(fr.t) if servo_in is not None else None
+                if servo_in is not None and servo_deg is None:
+                    no_servo += 1  # the controller has not sent an angle yet
+                    continue
                 try:
-                    e = est.estimate(fr.image, fr.t)
+                    e = est.estimate(tuple(images) if est.is_sequence else images[0], fr.t, servo_deg=servo_deg,
+                                     valid=reason is None)
                 except InputError:
                     bad_frames += 1  # a frame of the wrong shape from a misbehaving source
                     continue
-                rec = {
-                    "t": fr.t,
-                    "frame": fr.index,
-                    "x": e.x,
-                    "y": e.y,
-                    "z": e.z,
-                    "latency_ms": (time.perf_counter() - fr.captured) * 1e3,
-                }
+                unpaired += reason is not None
+                rec = _record(est, fr, e, reason)
                 for s in sinks:
                     s.write(rec)
                 frames += 1
         interrupted = bool(requested)
-        ok = interrupted or state["error"] is None
+        ok = interrupted or all(st["error"] is None for st in states)
     except KeyboardInterrupt:
         interrupted, ok = True, True
     finally:
         stop.set()
         slot.close()
-        thread.join(timeout=2.0)
+        for buf in partners:
+            buf.close()
+        for th in threads_:
+            th.join(timeout=2.0)
         for s in sinks:
             s.close(ok=ok)
-        src.close()
+        for src in srcs:
+            src.close()
+        if servo_in is not None:
+            servo_in.close()
         if owns_estimator:
             est.close()
-    if state["error"] is not None and not interrupted:
-        err = state["error"]
-        raise err if isinstance(err, TipsenseError) else TipsenseError(f"{source}: capture failed: {err}")
+    for name, st in zip(names, states):
+        if st["error"] is not None and not interrupted:
+            err = st["error"]
+            raise err if isinstance(err, TipsenseError) else TipsenseError(f"{name}: capture failed: {err}")
     seconds = time.perf_counter() - t_start
-    return {
-        "source": source,
+    stats = {
+        "source": names[0],
         "frames": frames,
-        "captured": state["captured"],
+        "captured": states[0]["captured"],
         "dropped": slot.dropped,
-        "corrupt": state["corrupt"] + bad_frames,
-        "reopened": state["reopened"],
+        "corrupt": states[0]["corrupt"] + bad_frames,
+        "reopened": states[0]["reopened"],
         "interrupted": interrupted,
         "seconds": round(seconds, 3),
         "fps": round(frames / seconds, 2) if seconds > 0 else None,
         "backend": backend_name,
     }
+    if len(srcs) > 1:
+        stats.update(sources=names, unpaired=unpaired, no_partner=no_partner,
+                     captured_by_camera=[st["captured"] for st in states])
+    if servo_in is not None:
+        stats.update(servo=servo_in.spec, no_servo=no_servo)
+        if isinstance(servo_in, UdpServo):
+            stats.update(servo_received=servo_in.received, servo_bad=servo_in.bad)
+    return stats

@@ -1,0 +1,188 @@
+"""`tipsense run` for TipNet: one --source per camera, frames paired by time (nearest within half a
+frame, as training pairs them), the servo angle from a log or from UDP datagrams, poses with
+quaternions, and a trained model tracking an unseen simulated take through the real CLI."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import av
+import numpy as np
+import pandas as pd
+import pytest
+from deploy_helpers import FPS, encode_clip, luma_clip, make_tipnet_folder, moving_frames
+from typer.testing import CliRunner
+
+from tipsense.cli import app
+from tipsense.errors import InputError, TipsenseError
+from tipsense.estimator import TipEstimator
+from tipsense.live import UdpServo, run_live
+from tipsense.sequences import _pair
+
+N = 24
+CAM1_LOST = (10, 11)  # cam1 dropped these two frames: cam0's frames 10 and 11 have no partner in time
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """Two cameras of one rig (cam1 exposes 11 ms after cam0 and lost two frames) and a servo log."""
+    d = tmp_path_factory.mktemp("rig")
+    cam0 = encode_clip(d / "cam0.mp4", moving_frames(N, seed=0))
+    keep = np.setdiff1d(np.arange(N), CAM1_LOST)
+    cam1 = encode_clip(d / "cam1.mp4", moving_frames(N, seed=1)[::-1][keep].copy(), times=0.511 + keep / FPS)
+    t = np.arange(0.3, 1.6, 0.01)
+    servo = d / "servo.csv"
+    servo.write_text("t,goal_deg,present_deg\n" + "".join(f"{a:.3f},0,{30 + 25 * np.sin(3 * a):.4f}\n" for a in t))
+    run = make_tipnet_folder(d / "run", np.concatenate([luma_clip(cam0), luma_clip(cam1)]))
+    return {"cam0": cam0, "cam1": cam1, "servo": servo, "run": run, "dir": d}
+
+
+def decoded(path):
+    with av.open(str(path)) as c:
+        frames = list(c.decode(video=0))
+    return frames, np.array([f.time for f in frames])
+
+
+def read_jsonl(text: str) -> list[dict]:
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def expected_poses(rig, servo_at):
+    """The estimator run by hand: each cam0 frame with cam1's nearest (sequences._pair), the servo
+    angle at the frame's time, the state updated only where the pair is within half a frame."""
+    (f0, t0), (f1, t1) = decoded(rig["cam0"]), decoded(rig["cam1"])
+    j, paired = _pair(t0, t1, 0.5 / FPS)
+    with TipEstimator.load(rig["run"]) as est:
+        poses = [np.r_[e.xyz, e.quat] for e in (est.estimate((f0[k], f1[j[k]]), t0[k], servo_deg=servo_at(t0[k]),
+                                                             valid=bool(paired[k])) for k in range(len(f0)))]
+    return np.array(poses), paired
+
+
+def test_two_sources_and_a_servo_log_pair_by_time_like_training(rig, tmp_path):
+    log = pd.read_csv(rig["servo"])
+    want, paired = expected_poses(rig, lambda t: float(np.interp(t, log["t"], log["present_deg"])))
+    assert paired.tolist() == [k not in CAM1_LOST for k in range(N)]
+    out = tmp_path / "poses.csv"
+    r = CliRunner().invoke(app, ["run", "--model", str(rig["run"]), "--source", str(rig["cam0"]), "--source",
+                                 str(rig["cam1"]), "--servo", str(rig["servo"]), "--fast", "--out", "-", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    recs = read_jsonl(r.stdout)
+    stats = json.loads(r.stderr.strip().splitlines()[-1])["stats"]
+    assert stats["frames"] == N and stats["unpaired"] == len(CAM1_LOST) and stats["captured_by_camera"] == [N, N - 2]
+    assert [x["frame"] for x in recs] == list(range(N))
+    got = np.array([[x[k] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")] for x in recs])
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
+    assert [x["valid"] for x in recs] == paired.tolist()
+    assert all("cam1 frame" in x["reason"] and "more than half a frame" in x["reason"] for x in recs if not x["valid"])
+    df = pd.read_csv(out)
+    assert list(df.columns) == ["t", "frame", "x", "y", "z", "qx", "qy", "qz", "qw", "valid", "latency_ms"]
+    np.testing.assert_allclose(df[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(), got, atol=1e-9)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_servo_angles_over_udp_newest_line_wins_and_junk_is_counted(rig):
+    servo = UdpServo(f"udp://:{free_udp_port()}")  # no host: localhost only
+    assert servo.address[0] == "127.0.0.1"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        for msg in (b"twelve\n", b"12.5\n", b"0.9 3.0\n1.0 47.25\n"):  # "T ANGLE" lines; the last one counts
+            tx.sendto(msg, servo.address)
+        deadline = time.monotonic() + 5
+        while servo.received < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    assert (servo.received, servo.bad, servo.latest) == (2, 1, 47.25)
+    stats = run_live(rig["run"], [str(rig["cam0"]), str(rig["cam1"])], servo=servo, fast=True, out=str(rig["dir"] / "u.jsonl"))
+    want, _ = expected_poses(rig, lambda t: 47.25)
+    recs = read_jsonl((rig["dir"] / "u.jsonl").read_text())
+    np.testing.assert_allclose([[x["x"], x["y"], x["z"]] for x in recs], want[:, :3], atol=1e-5)
+    assert stats["servo_received"] == 2 and stats["servo_bad"] == 1 and stats["no_servo"] == 0
+    for junk in (b"", b"1 2 3", b"nan", b"\xff\xfe", b"inf\n"):
+        assert UdpServo.parse(junk) is None, junk
+    assert UdpServo.parse(b" 5 \r\n") == 5.0 and UdpServo.parse(b"1.5 -20") == -20.0
+
+
+def test_servo_input_errors_and_the_note_for_a_model_without_servo(rig, tmp_path):
+    def run(*args):
+        return CliRunner().invoke(app, ["run", "--model", str(rig["run"]), "--source", str(rig["cam0"]), *args, "--fast"])
+
+    r = run("--source", str(rig["cam1"]))
+    assert r.exit_code != 0 and "trained with the servo angle: give --servo" in r.output
+    r = run("--servo", str(rig["servo"]))
+    assert r.exit_code != 0 and "reads 2 camera(s) (cam0, cam1): give --source once per camera" in r.output
+    r = run("--source", str(rig["cam1"]), "--servo", str(tmp_path / "nope.csv"))
+    assert r.exit_code != 0 and "nope.csv" in r.output and "servo log not found" in r.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t,goal_deg,present_deg\n0.1,0,1\n0.2,0,oops\n")
+    r = run("--source", str(rig["cam1"]), "--servo", str(bad))
+    assert r.exit_code != 0 and "bad.csv:3:3" in r.output
+    for wrong in ("udp:/127.0.0.1:9", "tcp://127.0.0.1:9", "udp://127.0.0.1:99999"):
+        r = run("--source", str(rig["cam1"]), "--servo", wrong)
+        assert r.exit_code != 0 and "--servo" in r.output, wrong
+    assert "Traceback" not in r.output
+
+    solo = make_tipnet_folder(tmp_path / "solo", luma_clip(rig["cam0"]), cameras=("cam0",), servo=False)
+    r = CliRunner().invoke(app, ["run", "--model", str(solo), "--source", str(rig["cam0"]), "--servo",
+                                 f"udp://:{free_udp_port()}", "--fast"])
+    assert r.exit_code == 0, r.output
+    assert "note: the model does not use the servo angle" in r.stderr
+    assert len(read_jsonl(r.stdout)) == N
+
+
+def test_run_refuses_a_servo_address_it_cannot_listen_on(rig):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        with pytest.raises(TipsenseError, match="cannot listen there"):
+            run_live(rig["run"], [str(rig["cam0"]), str(rig["cam1"])], servo=f"udp://127.0.0.1:{busy.getsockname()[1]}")
+    with pytest.raises(InputError, match="no such video file"):
+        run_live(rig["run"], [str(rig["cam0"]), str(rig["dir"] / "cam9.mp4")], servo=str(rig["servo"]))
+
+
+@pytest.mark.slow
+def test_live_run_with_two_cameras_and_the_servo_log_tracks_an_unseen_take(tmp_path_factory, tiny_study, tmp_path):
+    """The real CLI over the test take of a simulated study: both cameras, the servo log, the exported
+    graph; the tip follows the simulator's truth far better than the training split's mean does."""
+    from deploy_helpers import trained_tipnet
+    from scipy.spatial.transform import Rotation
+
+    from tipsense.export import export_onnx
+
+    run = trained_tipnet(tmp_path_factory, tiny_study)
+    (take,) = json.loads((run / "split.json").read_text())["test"]
+    onnx_file = export_onnx(run, tmp_path / "tipnet.onnx")
+    session = tiny_study / take
+    out = tmp_path / "poses.jsonl"
+    r = CliRunner().invoke(app, ["run", "--model", str(onnx_file), "--source", str(session / "cam0.mp4"), "--source",
+                                 str(session / "cam1.mp4"), "--servo", str(session / "servo.csv"), "--fast", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    recs = pd.DataFrame(read_jsonl(out.read_text()))
+    truth = pd.read_csv(session / "truth" / "frames.csv")
+    truth = truth[truth["camera"] == "cam0"].set_index("frame_index")
+    assert list(recs["frame"]) == list(truth.index)  # one line per frame, in order
+    assert recs["valid"].mean() > 0.95  # the two cameras pair within half a frame
+    # Scored from half a second after the sync flash: the live path cannot know the flash frames are
+    # no pose (evaluation masks them) and feeds them to the state, which then takes a moment to recover.
+    flash = json.loads((session / "truth" / "truth.json").read_text())["flash"]
+    keep = (recs["t"] > flash["off_host_s"] + 0.5).to_numpy()
+    got = recs.loc[keep, ["x", "y", "z"]].to_numpy()
+    want = truth.loc[recs.loc[keep, "frame"], ["x", "y", "z"]].to_numpy()
+    assert keep.sum() > 100
+    err = np.linalg.norm(got - want, axis=1).mean()
+    train_mean = np.array(json.loads((run / "model.json").read_text())["targets"]["mean"])
+    err_mean = np.linalg.norm(want - train_mean, axis=1).mean()  # the `mean` baseline
+    print(f"live mean error {err:.2f} mm, mean baseline {err_mean:.2f} mm")
+    assert err < 0.7 * err_mean, (err, err_mean)
+    assert np.corrcoef(got[:, 0], want[:, 0])[0, 1] > 0.9
+    # Orientation: a unit quaternion per frame, closer to the truth than no rotation at all.
+    q = recs.loc[keep, ["qx", "qy", "qz", "qw"]].to_numpy()
+    q_true = truth.loc[recs.loc[keep, "frame"], ["qx", "qy", "qz", "qw"]].to_numpy()
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
+    ang = np.degrees((Rotation.from_quat(q) * Rotation.from_quat(q_true).inv()).magnitude()).mean()
+    ang_none = np.degrees(Rotation.from_quat(q_true).magnitude()).mean()
+    print(f"orientation error {ang:.2f} deg, no rotation {ang_none:.2f} deg")
+    assert ang < 0.6 * ang_none, (ang, ang_none)
