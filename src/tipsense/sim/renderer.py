@@ -31,11 +31,11 @@ LENS_K1 = -0.06  # barrel distortion of the f-theta lens: r = f * th * (1 + k1 t
 GRID_DEG = np.arange(-30.0, 70.1, 10.0)  # per-segment bends at which rays are traced (both segments)
 MAX_DIVISOR = 6  # rays are traced at up to 1/6 of the output resolution and upsampled
 # auxetic lattice, as in the reference photo: many long thin slits per row, slanted a little
-N_SLITS_AROUND = 24
+N_SLITS_AROUND = 20
 ROW_PITCH_MM = 2.2
-SLIT_LENGTH_MM = 3.6
+SLIT_LENGTH_MM = 2.7
 SLIT_WIDTH_MM = 0.45
-SLIT_SLANT_DEG = 12.0  # from the circumferential direction; mirrored on the other tube
+SLIT_SLANT_DEG = 15.0  # from the circumferential direction; mirrored on the other tube
 SOLID_END_MM = 13.0  # solid ring at each end of the tube, with a few round holes
 LED_D0_MM = 15.0  # LED irradiance falls as 1 / (1 + (d / d0)^2)
 LUT_OFFSET = 8192  # see CameraRenderer.__init__
@@ -309,7 +309,7 @@ def _atlas_rows(build: Build, width: int) -> np.ndarray:
     v, rows = -build.inner_radius_mm, []
     while v < build.length_mm:
         rows.append(v)
-        v += float(np.clip(0.7 * _footprint(np.array(v), build, width), 0.05, 0.5))
+        v += float(np.clip((0.4 if v < 0 else 0.7) * _footprint(np.array(v), build, width), 0.05, 0.5))
     return np.array(rows + [build.length_mm])
 
 
@@ -380,14 +380,15 @@ def _socket_albedo(x: np.ndarray, y: np.ndarray, cam: str, look: Look) -> np.nda
     alb[(np.abs(y) < 0.9) & (x > 5.5) & (x < 9.5)] = 0.025  # slot: shows the socket's rotation
     for sy in (-7.0, 7.0):
         alb[np.hypot(x, y - sy) < 1.3] = 0.02  # screw holes
-    ring = np.abs(np.hypot(x + 6.5, y) - 1.6) < 0.45  # white paint ring around a hole, as on the rig
+    # outside the marker's disc: a hole ringed in white paint and the socket's number, as on the rig
+    ring = np.abs(np.hypot(x + 8.0, y) - 1.3) < 0.35
     alb[ring] = 0.75
-    alb[np.hypot(x + 6.5, y) < 1.1] = 0.02
-    digit = _digit_mask("1" if cam == "cam0" else "2")  # the sockets are numbered in white paint
-    n = digit.shape[0]
-    gx = np.clip(((x - 0.5) / 5.0 + 0.5) * n, 0, n - 1).astype(int)  # a 5 mm digit beside the slot
-    gy = np.clip(((y + 6.0) / 5.0 + 0.5) * n, 0, n - 1).astype(int)
-    inside = (np.abs(x - 0.5) < 2.5) & (np.abs(y + 6.0) < 2.5)
+    alb[np.hypot(x + 8.0, y) < 0.9] = 0.02
+    digit = _digit_mask("1" if cam == "cam0" else "2")
+    n, size, cx, cy = digit.shape[0], 3.6, 3.2, -7.6
+    gx = np.clip(((x - cx) / size + 0.5) * n, 0, n - 1).astype(int)
+    gy = np.clip(((y - cy) / size + 0.5) * n, 0, n - 1).astype(int)
+    inside = (np.abs(x - cx) < size / 2) & (np.abs(y - cy) < size / 2)
     alb = np.where(inside, np.maximum(alb, 0.75 * digit[n - 1 - gy, gx]), alb)
     if look.marker:
         alb[r < 6.5] = 0.9  # white cardboard disc (covers the shaft, not the digit or the ring)
