@@ -1,11 +1,15 @@
-"""Latency of the whole live path, one frame at a time: decode from H.264, resize + normalise,
-inference, total — the first call separately, then p50 / p95 over many frames — for each model,
-backend, device and thread count, with a description of the machine.
+"""Latency of the whole live path, one frame at a time: decode from H.264, preprocess, inference,
+total — the first call separately, then p50 / p95 over many frames — for each model, backend,
+device and thread count, with a description of the machine.
 
-The clip is a short simulated 480x360 recording (the seed's camera), encoded once with libx264,
-so decode costs what it costs on the robot's own files. Without a model run, the seed
-architectures get fixed-seed random weights (latency does not depend on the weights) and
-normalisation statistics measured on the clip.
+The clip is a short simulated 480x360 recording of both cameras (the seed's camera), encoded once
+with libx264, so decode costs what it costs on the robot's own files. A model reading two cameras
+decodes one frame of each per estimate (``decode`` is their sum). What a model is handed is what it
+needs: TipNet the decoder's ``av.VideoFrame`` (its luma path needs no RGB conversion), the seed's
+networks an RGB array, whose YUV -> RGB conversion is counted in ``decode``. So
+``p50_ms.total - p50_ms.decode`` is decoded frames -> pose. Without a model run, an architecture
+gets fixed-seed random weights (latency does not depend on the weights) and normalisation
+statistics measured on the clip.
 """
 
 from __future__ import annotations
@@ -92,10 +96,11 @@ def _synthetic_clip(folder: Path, *, seconds: float, size: tuple[int, int], fps:
 
 
 class _Clip:
-    """Decodes the clip one frame at a time, forever (it reopens at the end), timing each decode."""
+    """Decodes the clip one frame at a time, forever (it reopens at the end), timing each decode.
+    ``raw``: hand out the decoder's av.VideoFrame; else an RGB array (the conversion timed as decode)."""
 
-    def __init__(self, path: Path, threads: int):
-        self.path, self.threads = path, threads
+    def __init__(self, path: Path, threads: int, raw: bool = False):
+        self.path, self.threads, self.raw = path, threads, raw
         self._open()
 
     def _open(self) -> None:
@@ -122,7 +127,7 @@ class _Clip:
                 frame = next(self.it)
         except av.error.FFmpegError as e:  # damage past the first frame (which _check_clip decoded)
             raise InputError(self.path, f"decoding failed: {getattr(e, 'strerror', None) or e}") from None
-        image = frame.to_ndarray(format="rgb24")
+        image = frame if self.raw else frame.to_ndarray(format="rgb24")
         return image, (time.perf_counter() - t0) * 1e3
 
     def close(self) -> None:
@@ -146,8 +151,11 @@ def _random_model(name: str, folder: Path, clip: Path) -> Path:
     import torch
 
     from .io.video import open_video
-    from .models import build_model, save_model
+    from .models import build_model, is_sequence, save_model
     from .preprocess import resize_frame, to_unit_float
+
+    if is_sequence(name):
+        return _random_sequence_model(name, folder, clip)
 
     with open_video(clip) as v:
         imgs = [resize_frame(img, (224, 224)) for _, (_, _, img) in zip(range(30), v.frames())]
@@ -167,6 +175,86 @@ def _random_model(name: str, folder: Path, clip: Path) -> Path:
     return run
 
 
+def _random_sequence_model(name: str, folder: Path, clip: Path) -> Path:
+    """A TipNet folder as ``train`` writes it (both cameras, the servo angle, the architecture's
+    defaults), fixed-seed random weights, image statistics of the clip's luma."""
+    import torch
+
+    from .io.video import open_video
+    from .models import build_model, save_model
+    from .preprocess import LUMA_FACTOR, LUMA_NAME, luma_size, luma_small
+
+    with open_video(clip) as v:
+        size = luma_size(v.width, v.height)
+        px = np.stack([luma_small(f, size) for _, (_, _, f) in zip(range(30), v.frames(fmt=None))]) / 255.0
+    cameras = ["cam0", "cam1"]
+    torch.manual_seed(0)
+    model = build_model(name, input_size=size, cameras=len(cameras), servo=True)
+    stats = {"image_mean": float(px.mean()), "image_std": float(max(px.std(), 1e-3)), "target_mean": [0.0, 0.0, 100.0],
+             "target_std": [10.0, 10.0, 5.0], "servo_mean": 30.0, "servo_std": 20.0}
+    model.set_statistics(**stats)
+    run = folder / name
+    run.mkdir(parents=True, exist_ok=True)
+    meta = {
+        "architecture": name,
+        "arch": {"cameras": len(cameras), "servo": True, "temporal": model.temporal, "orientation": model.orientation},
+        "input": {"width": size[0], "height": size[1], "camera": cameras[0], "cameras": cameras, "format": "gray",
+                  "resize": LUMA_NAME, "factor": LUMA_FACTOR},
+        "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},
+        "servo": {"used": True, "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
+        "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": stats["target_mean"], "std": stats["target_std"]},
+        "state": {"size": model.hidden, "temporal": model.temporal},
+        "config": {"note": "random weights for benchmarking"},
+    }
+    save_model(run, model.eval(), meta)
+    return run
+
+
+def _camera_clips(cameras: list[str], clip: Path) -> list[Path]:
+    """The clip of each camera: ``camN.mp4`` beside the given clip when there is one (a simulated or
+    recorded session), else the given clip itself (decoded once per camera all the same)."""
+    out = []
+    for cam in cameras:
+        sibling = clip.parent / f"{cam}{clip.suffix}"
+        out.append(sibling if sibling.is_file() else clip)
+    return out
+
+
+def _servo_angle(i: int) -> float:
+    """A smooth sweep, as a servo model is fed live (its value does not change the cost)."""
+    return 30.0 + 20.0 * float(np.sin(i / 15.0))
+
+
+class _Feed:
+    """One decoded frame per camera the estimator reads, what it is handed, and the decode time."""
+
+    def __init__(self, est: TipEstimator, clip: Path, threads: int):
+        self.est = est
+        self.clips = [_Clip(p, threads, raw=est.is_sequence) for p in _camera_clips(est.cameras, clip)]
+        self.i = 0
+
+    def estimate(self):
+        frames, dec = [], 0.0
+        for c in self.clips:
+            image, ms = c.next()
+            frames.append(image)
+            dec += ms
+        self.i += 1
+        est = self.est
+        servo = _servo_angle(self.i) if est.uses_servo else None
+        return dec, est.estimate(tuple(frames) if est.is_sequence else frames[0], servo_deg=servo)
+
+    def close(self) -> None:
+        for c in self.clips:
+            c.close()
+
+
+def _handed(est: TipEstimator) -> str:
+    if est.is_sequence:
+        return "av.VideoFrame per camera (luma read by swscale, no RGB conversion)"
+    return "RGB uint8 array (the YUV -> RGB conversion is counted in decode)"
+
+
 def _stats(values: list[float], q: float) -> float:
     return round(float(np.percentile(values, q)), 4)
 
@@ -174,10 +262,10 @@ def _stats(values: list[float], q: float) -> float:
 def bench_one(path: Path, clip: Path, *, backend: str, threads: int, device: str, n_frames: int) -> dict[str, Any]:
     """One configuration: first call, then ``n_frames`` frames decoded and estimated one by one."""
     est = TipEstimator.load(path, backend=backend, threads=threads, device=device)
-    src = _Clip(clip, threads)
+    src = _Feed(est, clip, threads)
+    about = {"architecture": str(est.meta["architecture"]), "cameras": list(est.cameras), "handed": _handed(est)}
     try:
-        image, dec = src.next()
-        e = est.estimate(image)
+        dec, e = src.estimate()
         first = {
             "decode": round(dec, 4),
             "preprocess": round(e.preprocess_ms, 4),
@@ -186,8 +274,7 @@ def bench_one(path: Path, clip: Path, *, backend: str, threads: int, device: str
         }
         stages: dict[str, list[float]] = {"decode": [], "preprocess": [], "inference": [], "estimate": [], "total": []}
         for _ in range(n_frames):
-            image, dec = src.next()
-            e = est.estimate(image)
+            dec, e = src.estimate()
             stages["decode"].append(dec)
             stages["preprocess"].append(e.preprocess_ms)
             stages["inference"].append(e.inference_ms)
@@ -201,6 +288,7 @@ def bench_one(path: Path, clip: Path, *, backend: str, threads: int, device: str
         "backend": backend,
         "device": device,
         "threads": threads,
+        **about,
         "first_call_ms": first,
         "p50_ms": {k: _stats(v, 50) for k, v in stages.items()},
         "p95_ms": {k: _stats(v, 95) for k, v in stages.items()},
@@ -266,7 +354,8 @@ def run_bench(
             if m.lower() in MODELS and not Path(m).exists():
                 paths[m.lower()] = _random_model(m.lower(), tmp / "models", clip)
             elif Path(m).exists():
-                paths[Path(m).name] = Path(m)
+                # Rows name the model folder; two folders of one name (a/run, b/run) keep their paths.
+                paths[m if Path(m).name in paths else Path(m).name] = Path(m)
             else:
                 raise TipsenseError(f"{m!r}: neither an architecture ({', '.join(MODELS)}) nor a model folder / .onnx file")
         configs = []
@@ -377,4 +466,70 @@ def compare_backends(path: Path, clip: Path, *, n_frames: int = 300, threads: in
         k: round(out["torch"]["p50_ms"][k] / out["onnxruntime"]["p50_ms"][k], 3)
         for k in ("preprocess", "inference", "estimate", "total")
     }
+    return out
+
+
+def compare_models(entries: list[tuple[str, Path, str]], clip: Path, *, n_frames: int = 300, threads: int = 1,
+                   block: int = 25) -> dict[str, Any]:
+    """Several (label, model, backend) on literally the same decoded frames, in one process and one
+    thread, interleaved in blocks: ``block`` frames of every camera are decoded once, then every
+    estimator runs over the block in turn (the order rotating from block to block). Load changes on a
+    shared machine hit all alike, yet each model runs warm, as it would alone on the robot (frame by
+    frame alternation would time each model on caches the other one just filled).
+    A sequence model gets the decoder's frames of its cameras; a single-frame model the RGB array of
+    its camera, whose conversion is timed as its ``rgb_conversion`` (and counted in its decode).
+    Returns p50 / p95 per stage per label; ``estimate`` is decoded frames -> pose."""
+    ests = [(label, TipEstimator.load(path, backend=backend, threads=threads)) for label, path, backend in entries]
+    cameras = list(dict.fromkeys(cam for _, est in ests for cam in est.cameras))
+    clips = dict(zip(cameras, (_Clip(p, threads, raw=True) for p in _camera_clips(cameras, clip))))
+    keys = ("decode", "rgb_conversion", "preprocess", "inference", "estimate", "total")
+    stages = {label: {k: [] for k in keys} for label, _ in ests}
+
+    def run_one(est, frames: dict, dec: dict, i: int, s: dict | None) -> None:
+        conv = 0.0
+        if est.is_sequence:
+            handed = tuple(frames[c] for c in est.cameras)
+        else:
+            t0 = time.perf_counter()
+            handed = frames[est.camera].to_ndarray(format="rgb24")
+            conv = (time.perf_counter() - t0) * 1e3
+        e = est.estimate(handed, servo_deg=_servo_angle(i) if est.uses_servo else None)
+        if s is not None:
+            decode = sum(dec[c] for c in est.cameras) + conv
+            for name, v in zip(keys, (decode, conv, e.preprocess_ms, e.inference_ms, e.latency_ms, decode + e.latency_ms)):
+                s[name].append(v)
+
+    def decode_one() -> tuple[dict, dict]:
+        frames, dec = {}, {}
+        for cam, c in clips.items():
+            frames[cam], dec[cam] = c.next()
+        return frames, dec
+
+    try:
+        first = decode_one()
+        for _, est in ests:  # every estimator's first call, not timed
+            run_one(est, *first, 0, None)
+        done, k = 0, 0
+        while done < n_frames:
+            chunk = [decode_one() for _ in range(min(block, n_frames - done))]
+            for label, est in ests[k:] + ests[:k]:
+                for j, (frames, dec) in enumerate(chunk):
+                    run_one(est, frames, dec, done + j + 1, stages[label])
+            done += len(chunk)
+            k = (k + 1) % len(ests)
+        about = {label: {"architecture": str(est.meta["architecture"]), "backend": est.backend,
+                         "cameras": list(est.cameras), "handed": _handed(est)} for label, est in ests}
+    finally:
+        for c in clips.values():
+            c.close()
+        for _, est in ests:
+            est.close()
+    out: dict[str, Any] = {"threads": threads, "frames": n_frames, "block": block}
+    for label, _ in ests:
+        out[label] = {
+            **about[label],
+            "p50_ms": {k: _stats(v, 50) for k, v in stages[label].items()},
+            "p95_ms": {k: _stats(v, 95) for k, v in stages[label].items()},
+            "fps": round(1000.0 / float(np.mean(stages[label]["total"])), 2),
+        }
     return out
