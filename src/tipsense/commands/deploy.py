@@ -89,7 +89,7 @@ def run_cmd(
 @user_errors
 def bench(
     model: list[str] = typer.Option(
-        None, "--model", help="Architecture name (random weights) or model folder / .onnx; repeatable. Default: the three seed architectures."
+        None, "--model", help="Architecture name (random weights) or model folder / .onnx; repeatable. Default: every architecture."
     ),
     backend: list[str] = typer.Option(None, "--backend", help="torch, onnxruntime; repeatable. Default: both."),
     threads: list[int] = typer.Option(None, "--threads", help="Thread counts; repeatable. Default: 1..number of cores."),
@@ -98,7 +98,10 @@ def bench(
     clip: Path = typer.Option(None, "--clip", help="Video to decode (default: a 2 s simulated 480x360 H.264 clip)."),
     as_json: bool = typer.Option(False, "--json", help="Print only the JSON object (still on the last line)."),
 ):
-    """Per-stage latency (decode H.264, resize + normalise, inference, total) per model, backend, threads."""
+    """Per-stage latency (decode H.264, preprocess, inference, total) per model, backend, threads.
+
+    total - decode is decoded frames -> pose: TipNet is handed the decoder's frames of both cameras
+    (no RGB conversion), the seed networks an RGB array (its conversion counts as decode)."""
     from ..bench import format_table, run_bench
 
     result = run_bench(
