@@ -317,6 +317,8 @@ def test_tipnet_bad_calls_are_clear_input_errors(tipnet_run, two_cameras, backen
             est.estimate(frames[0][0], servo_deg=10.0)
         with pytest.raises(InputError, match="got 3 frame"):
             est.estimate((*pair, frames[0][1]), servo_deg=10.0)
+        with pytest.raises(InputError, match="got 1 frame"):
+            est.estimate([[1, 2, 3]], servo_deg=10.0)  # not a frame per camera (and no stale second camera)
         with pytest.raises(InputError, match="trained with the servo angle: pass servo_deg"):
             est.estimate(pair)
         with pytest.raises(InputError, match="finite"):

@@ -322,7 +322,7 @@ class TipEstimator:
     def _frame_list(self, frames) -> tuple:
         """One frame, or one per camera in the model's camera order, as a tuple; InputError otherwise."""
         got = tuple(frames) if isinstance(frames, (tuple, list)) else (frames,)
-        if len(got) != len(self.cameras) and all(isinstance(f, (np.ndarray, av.VideoFrame)) for f in got):
+        if len(got) != len(self.cameras):
             raise InputError(None, f"this model reads {len(self.cameras)} camera(s) ({', '.join(self.cameras)}) "
                                    f"per estimate; got {len(got)} frame(s)")
         return got

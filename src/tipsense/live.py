@@ -50,7 +50,7 @@ FIELDS = ("t", "frame", "x", "y", "z", "latency_ms")
 class Frame:
     index: int  # 0-based position in the source stream
     t: float  # capture time, s: the file's pts (host clock of the recording) or arrival time (live)
-    image: np.ndarray | None  # None marks a frame the decoder could not read
+    image: Any  # RGB array, or the decoder's av.VideoFrame for TipNet; None: the decoder could not read it
     captured: float  # time.perf_counter() when the capture thread got it, for latency
 
 
