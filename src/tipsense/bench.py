@@ -477,10 +477,12 @@ def compare_models(entries: list[tuple[str, Path, str]], clip: Path, *, n_frames
     shared machine hit all alike, yet each model runs warm, as it would alone on the robot (frame by
     frame alternation would time each model on caches the other one just filled).
     A sequence model gets the decoder's frames of its cameras; a single-frame model the RGB array of
-    its camera, whose conversion is timed as its ``rgb_conversion`` (and counted in its decode).
+    its camera, converted right after decoding as the live capture thread does, and timed as its
+    ``rgb_conversion`` (counted in its decode).
     Returns p50 / p95 per stage per label; ``estimate`` is decoded frames -> pose."""
     ests = [(label, TipEstimator.load(path, backend=backend, threads=threads)) for label, path, backend in entries]
     cameras = list(dict.fromkeys(cam for _, est in ests for cam in est.cameras))
+    rgb_cameras = {est.camera for _, est in ests if not est.is_sequence}
     clips = dict(zip(cameras, (_Clip(p, threads, raw=True) for p in _camera_clips(cameras, clip))))
     keys = ("decode", "rgb_conversion", "preprocess", "inference", "estimate", "total")
     stages = {label: {k: [] for k in keys} for label, _ in ests}
@@ -490,9 +492,7 @@ def compare_models(entries: list[tuple[str, Path, str]], clip: Path, *, n_frames
         if est.is_sequence:
             handed = tuple(frames[c] for c in est.cameras)
         else:
-            t0 = time.perf_counter()
-            handed = frames[est.camera].to_ndarray(format="rgb24")
-            conv = (time.perf_counter() - t0) * 1e3
+            handed, conv = frames[("rgb", est.camera)]
         e = est.estimate(handed, servo_deg=_servo_angle(i) if est.uses_servo else None)
         if s is not None:
             decode = sum(dec[c] for c in est.cameras) + conv
@@ -503,6 +503,10 @@ def compare_models(entries: list[tuple[str, Path, str]], clip: Path, *, n_frames
         frames, dec = {}, {}
         for cam, c in clips.items():
             frames[cam], dec[cam] = c.next()
+            if cam in rgb_cameras:
+                t0 = time.perf_counter()
+                rgb = frames[cam].to_ndarray(format="rgb24")
+                frames[("rgb", cam)] = rgb, (time.perf_counter() - t0) * 1e3
         return frames, dec
 
     try:
