@@ -28,10 +28,10 @@ class Build:
     tip_offset_mm: float = 12.0  # rigid tip piece: top of the tube to the tip rigid body's pivot
     bend_gain_deg: float = 70.0  # static bend at 180 deg of servo, before wear
     bend_exponent: float = 1.15  # >1: the finger is stiffer at small angles (slack in the gears)
-    hysteresis_deg: float = 8.0  # play width on the servo angle (loading vs unloading)
-    lag_tau_s: float = 0.3  # viscoelastic time constant of curvature following the servo
+    hysteresis_deg: float = 1.5  # play width on the servo angle (loading vs unloading)
+    lag_tau_s: float = 0.06  # viscoelastic time constant of curvature following the servo
     creep_fraction: float = 0.04  # extra bend after holding a load for long (relative)
-    creep_tau_s: float = 25.0
+    creep_tau_s: float = 75.0
     extension_per_rad: float = 0.02  # axial extension (relative) per radian of bend
     y_drift_mm: float = 1.2  # out-of-plane tip drift at full bend (sign: build-specific)
     twist_deg: float = 2.5  # tip twist about z at full bend
@@ -63,10 +63,12 @@ def draw_build(rng: np.random.Generator, name: str) -> Build:
         tip_offset_mm=float(rng.uniform(10.0, 14.0)),
         bend_gain_deg=float(rng.uniform(60.0, 80.0)),
         bend_exponent=float(rng.uniform(1.05, 1.3)),
-        hysteresis_deg=float(rng.uniform(5.0, 12.0)),
-        lag_tau_s=float(rng.uniform(0.2, 0.45)),
-        creep_fraction=float(rng.uniform(0.02, 0.06)),
-        creep_tau_s=float(rng.uniform(15.0, 40.0)),
+        # centred on the fit to the real HSA platform (docs/twin.md, scripts/fit_twin.py): hysteresis
+        # 0-1.7 deg, lag and dead time below the logs' 0.1 s resolution, creep up to 6 % over ~60-90 s
+        hysteresis_deg=float(rng.uniform(0.5, 2.5)),
+        lag_tau_s=float(rng.uniform(0.02, 0.1)),
+        creep_fraction=float(rng.uniform(0.01, 0.06)),
+        creep_tau_s=float(rng.uniform(50.0, 100.0)),
         extension_per_rad=float(rng.uniform(0.01, 0.03)),
         y_drift_mm=float(rng.choice([-1, 1]) * rng.uniform(0.5, 2.0)),
         twist_deg=float(rng.choice([-1, 1]) * rng.uniform(1.0, 4.0)),

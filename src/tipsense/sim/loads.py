@@ -76,10 +76,10 @@ def draw_scenario(condition: str, rng: np.random.Generator, build, *, t0: float,
         while t < t1:
             dur = float(rng.uniform(0.3, 1.5))
             az = rng.uniform(0, 2 * np.pi)  # across the bending plane and in it
-            mag = rng.uniform(1.0, 3.0)
+            mag = rng.uniform(1.5, 3.5)
             f = (mag * np.cos(az), mag * np.sin(az), float(rng.normal(0, 0.2)))
             pushes.append((t, dur, *(float(v) for v in f)))
-            t += dur + float(rng.uniform(0.3, 1.5))
+            t += dur + float(rng.uniform(0.2, 1.2))
         offset = (0.0, float(rng.uniform(-0.4, 0.4) * build.spacing_mm), 0.0)
         return Scenario(condition, pushes=tuple(pushes), offset_mm=offset)
     raise TipsenseError(f"unknown condition {condition!r}")
