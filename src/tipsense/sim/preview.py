@@ -29,6 +29,7 @@ def load_rows(build):
     fk = forward_kinematics(rest_strains([15.0], build), build)
     depth = float((load_point(fk, np.array([N_SEGMENTS]), np.zeros(3)) @ np.array(n))[0])
     return (
+        ("free (same look as the loads below)", Scenario()),
         ("contact: object stops the tip at 15 deg", Scenario("contact", "stop", 15.0, n, depth, N_SEGMENTS)),
         ("payload: 150 g at the tip", Scenario("payload", payload_g=150.0)),
         ("push: 2 N across the bending plane", Scenario("push", pushes=((0.0, 2.0, 0.0, 2.0, 0.0),))),
