@@ -81,6 +81,19 @@ def test_two_sources_and_a_servo_log_pair_by_time_like_training(rig, tmp_path):
     np.testing.assert_allclose(df[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(), got, atol=1e-9)
 
 
+def test_files_of_two_cameras_play_in_step_on_their_common_clock(rig, capsys):
+    """Without --fast each file plays at its own rate from one shared origin, so the second camera's
+    frames are there when the first camera's frame of the same moment is estimated."""
+    stats = run_live(rig["run"], [str(rig["cam0"]), str(rig["cam1"])], servo=str(rig["servo"]), out="-")
+    recs = read_jsonl(capsys.readouterr().out)
+    assert stats["captured_by_camera"] == [N, N - 2] and len(recs) == stats["frames"] >= 3
+    assert stats["frames"] + stats["dropped"] == N
+    assert stats["seconds"] >= (N - 1) / FPS * 0.8  # played at the recording's rate, not as fast as possible
+    lost = [x for x in recs if x["frame"] in CAM1_LOST]
+    assert all(not x["valid"] for x in lost)
+    assert sum(x["valid"] for x in recs) >= len(recs) - len(lost) - 1  # the others found their partner in time
+
+
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
