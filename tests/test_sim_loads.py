@@ -143,3 +143,17 @@ def test_bad_conditions_fail_cleanly_without_output(tmp_path):
     res = CliRunner().invoke(app, ["simulate", "--out", str(tmp_path / "s"), "--conditions", "free,wind"])
     assert res.exit_code != 0 and "--conditions" in res.output and "Traceback" not in res.output
     assert not (tmp_path / "s").exists()
+
+
+def test_fast_view_matches_tracing_the_loaded_shape_itself():
+    from tipsense.sim.renderer import _camera_rays, _focal, trace_fields
+
+    ren = CameraRenderer(BUILD, "cam1", (160, 120), Look())
+    rays = _camera_rays(ren._px, ren._py, _focal(160), BUILD)
+    for bend, force in ((23.0, (0, 2.0, 0)), (40.0, (-1.4, 1.4, 0)), (50.0, (-2.5, 0, 0))):
+        k = solve_statics(rest_strains([bend], BUILD), np.array([force], float), BUILD)
+        exact = trace_fields(k[0], BUILD, rays)[0]
+        fast = ren.low_res_fields(view_from_strains(k, BUILD)[0])[0].ravel()
+        wall = (exact >= 0) & (fast >= 0)
+        assert np.median(np.abs(exact - fast)[wall]) < 0.5  # mm along the tube
+        assert np.mean((exact < 0) != (fast < 0)) < 0.02  # who sees the base agrees

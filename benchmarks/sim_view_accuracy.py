@@ -1,0 +1,46 @@
+"""How closely the renderer's fast view (traced grid of in-plane segment bends, turned to the bending
+direction) matches tracing the actual loaded shape ray by ray, at the traced resolution.
+
+Prints one line per shape, then one JSON line: the median |v| error (mm along the tube) of pixels
+where both see the wall, and the share of pixels where one sees the base and the other the wall.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+
+def main(size=(480, 360)) -> dict:
+    from tipsense.sim.kinematics import draw_build
+    from tipsense.sim.renderer import CameraRenderer, Look, _camera_rays, _focal, trace_fields, view_from_strains
+    from tipsense.sim.shape import rest_strains, solve_statics
+
+    build = draw_build(np.random.default_rng(0), "A")
+    ren = CameraRenderer(build, "cam0", size, Look())
+    rays = _camera_rays(ren._px, ren._py, _focal(size[0]), build)
+    cases = {"free 23 deg": (23.0, (0, 0, 0)), "free 47 deg": (47.0, (0, 0, 0)),
+             "push in plane 1.5 N at 23 deg": (23.0, (1.5, 0, 0)), "push across 2 N at 23 deg": (23.0, (0, 2.0, 0)),
+             "push diagonal 2 N at 40 deg": (40.0, (-1.4, 1.4, 0)), "contact-like -2.5 N at 55 deg": (55.0, (-2.5, 0, 0))}
+    rows = []
+    for name, (bend, force) in cases.items():
+        k = solve_statics(rest_strains([bend], build), np.array([force], float), build)
+        exact = trace_fields(k[0], build, rays)
+        fast = ren.low_res_fields(view_from_strains(k, build)[0])[0].ravel()
+        both_wall = (exact[0] >= 0) & (fast >= 0)
+        err = np.abs(exact[0] - fast)[both_wall]
+        mismatch = float(np.mean((exact[0] < 0) != (fast < 0)))
+        rows.append({"shape": name, "median_v_err_mm": round(float(np.median(err)), 3),
+                     "p90_v_err_mm": round(float(np.percentile(err, 90)), 3), "base_wall_mismatch": round(mismatch, 4)})
+        print(rows[-1])
+    out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": rows}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
