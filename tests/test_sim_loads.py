@@ -90,7 +90,7 @@ def test_payload_and_push_apply_what_the_scenario_says():
 @pytest.fixture(scope="module")
 def loaded_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("loads") / "study"
-    simulate_study(out, trajectories=4, seconds=6.0, seed=3, size=(64, 48), progress=False)
+    simulate_study(out, trajectories=4, seconds=6.0, seed=3, size=(64, 48), progress=False, conditions=loads.CONDITIONS)
     return out
 
 

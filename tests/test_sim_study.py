@@ -126,13 +126,14 @@ def _digest(folder):
 
 
 def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
-    kw = dict(trajectories=2, seconds=1.5, size=(64, 48), progress=False)
+    kw = dict(trajectories=4, seconds=1.5, size=(64, 48), progress=False,
+              conditions=("free", "contact", "payload", "push"))  # one take per condition
     a, b, c = (tmp_path / n for n in "abc")
     simulate_study(a, seed=7, **kw)
     simulate_study(b, seed=7, **kw)
     simulate_study(c, seed=8, **kw)
     da = _digest(a)
-    assert da == _digest(b) and len(da) == 1 + 2 * 8
+    assert da == _digest(b) and len(da) == 1 + 4 * 8
     dc = _digest(c)
     assert da["s000/cam0.mp4"] != dc["s000/cam0.mp4"] and da["s000/mocap.csv"] != dc["s000/mocap.csv"]
     assert b"creation_time" not in (a / "s000" / "cam0.mp4").read_bytes()

@@ -41,11 +41,12 @@ def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
 
 
 def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = True, seed: int = 0,
-                   size=(480, 360), progress: bool = True, conditions=CONDITIONS) -> list[Path]:
+                   size=(480, 360), progress: bool = True, conditions=("free",)) -> list[Path]:
     """Write ``out/study.json`` and one raw session per trajectory (``out/s000`` ...); returns their paths.
 
     Take i is recorded under ``conditions[i % len(conditions)]`` (free, contact, payload, push), so
-    every condition gets its share of takes and of builds.
+    every condition gets its share of takes and of builds. The CLI's default is the mix of all four;
+    here it is free takes only, so callers that predate loads get the studies they expect.
     """
     conditions = tuple(conditions)
     bad = [c for c in conditions if c not in CONDITIONS]
