@@ -1,12 +1,12 @@
 """Latency of the live path at one thread, decoded frames -> pose (preprocess + inference +
 post-processing, for every camera the model reads): TipNet (the default; both cameras and the servo
-angle) on ONNX Runtime against SimpleCNN (the seed's network) on PyTorch eager, on the same decoded
-frames of a simulated 480x360 H.264 recording of both cameras, in one process, interleaved in blocks
-of --block frames (each model runs warm over a block, as alone on the robot, and load changes on a
-shared machine hit both; --block 1 alternates every frame, timing each model on caches the other
-just filled). Decode stays outside the compared figure: TipNet is handed the decoder's
+angle) on ONNX Runtime against SimpleCNN (the seed's network) on PyTorch eager, on the same frames
+of a simulated 480x360 H.264 recording of both cameras, in one process: each model runs its own
+live loop (decode, estimate) for --block frames, then the other does (each runs as alone on the
+robot, and load changes on a shared machine hit both; --block 1 alternates every frame, timing each
+model on caches the other just filled). Decode stays outside the compared figure: TipNet is handed the decoder's
 av.VideoFrames (its luma path needs no RGB conversion), SimpleCNN an RGB array (the conversion is
-reported beside it, and in a second ratio). Prints a table, then one JSON line whose "ratio" is
+reported beside it, as part of its decode). Prints a table, then one JSON line whose "ratio" is
 SimpleCNN's p50 over TipNet's.
 
     .venv/bin/python benchmarks/latency.py [--tipnet RUN_OR_ONNX] [--simplecnn RUN] [--frames 300] [--block 25]
@@ -50,13 +50,12 @@ def main() -> None:
               f"{p['inference']:6.3f} {p['estimate']:12.3f} | {q['estimate']:6.3f} | {r['handed']}")
     t, s = res["tipnet"]["p50_ms"], res["simplecnn"]["p50_ms"]
     ratio = round(s["estimate"] / t["estimate"], 2)
-    with_rgb = round((s["estimate"] + s["rgb_conversion"]) / t["estimate"], 2)
     print(f"decoded frames -> pose: SimpleCNN (torch eager) / TipNet (onnxruntime) = {ratio}x "
-          f"(target {TARGET:g}x, aim {AIM:g}x); counting SimpleCNN's RGB conversion too: {with_rgb}x")
+          f"(target {TARGET:g}x, aim {AIM:g}x); decode (SimpleCNN's incl. its RGB conversion) is outside it")
     print(json.dumps({"benchmark": "latency", "compared": "decoded frames -> pose, p50, 1 thread",
                       "tipnet": str(args.tipnet or "random weights"), "simplecnn": str(args.simplecnn or "random weights"),
                       "clip": kind, "threads": 1, "frames": args.frames, "block": max(1, args.block), "tipnet_ms": t["estimate"],
-                      "simplecnn_ms": s["estimate"], "ratio": ratio, "ratio_with_rgb_conversion": with_rgb,
+                      "simplecnn_ms": s["estimate"], "ratio": ratio,
                       "target": TARGET, "aim": AIM, "meets_target": ratio >= TARGET, "result": res, "machine": machine()}))
 
 

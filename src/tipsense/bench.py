@@ -127,8 +127,14 @@ class _Clip:
                 frame = next(self.it)
         except av.error.FFmpegError as e:  # damage past the first frame (which _check_clip decoded)
             raise InputError(self.path, f"decoding failed: {getattr(e, 'strerror', None) or e}") from None
-        image = frame if self.raw else frame.to_ndarray(format="rgb24")
-        return image, (time.perf_counter() - t0) * 1e3
+        if self.raw:
+            self.conversion_ms = 0.0
+            return frame, (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        image = frame.to_ndarray(format="rgb24")
+        t2 = time.perf_counter()
+        self.conversion_ms = (t2 - t1) * 1e3  # the YUV -> RGB part of the decode time
+        return image, (t2 - t0) * 1e3
 
     def close(self) -> None:
         self.container.close()
@@ -234,11 +240,12 @@ class _Feed:
         self.i = 0
 
     def estimate(self):
-        frames, dec = [], 0.0
+        frames, dec, self.conversion_ms = [], 0.0, 0.0
         for c in self.clips:
             image, ms = c.next()
             frames.append(image)
             dec += ms
+            self.conversion_ms += c.conversion_ms
         self.i += 1
         est = self.est
         servo = _servo_angle(self.i) if est.uses_servo else None
@@ -471,61 +478,40 @@ def compare_backends(path: Path, clip: Path, *, n_frames: int = 300, threads: in
 
 def compare_models(entries: list[tuple[str, Path, str]], clip: Path, *, n_frames: int = 300, threads: int = 1,
                    block: int = 25) -> dict[str, Any]:
-    """Several (label, model, backend) on literally the same decoded frames, in one process and one
-    thread, interleaved in blocks: ``block`` frames of every camera are decoded once, then every
-    estimator runs over the block in turn (the order rotating from block to block). Load changes on a
-    shared machine hit all alike, yet each model runs warm, as it would alone on the robot (frame by
-    frame alternation would time each model on caches the other one just filled).
-    A sequence model gets the decoder's frames of its cameras; a single-frame model the RGB array of
-    its camera, converted right after decoding as the live capture thread does, and timed as its
-    ``rgb_conversion`` (counted in its decode).
+    """Several (label, model, backend) in one process and one thread, interleaved in blocks: each
+    model runs its own live loop (decode one frame per camera it reads, estimate) for ``block``
+    frames, then the next model does, the order rotating from block to block. Every model has its
+    own decoder per camera at the same place in the clip, so all see the same frames; load changes
+    on a shared machine hit all alike, yet each model runs as it would alone on the robot, not on
+    caches the other one just filled (``block=1`` alternates every frame and shows that cost).
+    A sequence model is handed the decoder's frames; a single-frame model an RGB array, converted
+    at decode as in the live capture thread and timed as ``rgb_conversion`` (within ``decode``).
     Returns p50 / p95 per stage per label; ``estimate`` is decoded frames -> pose."""
     ests = [(label, TipEstimator.load(path, backend=backend, threads=threads)) for label, path, backend in entries]
-    cameras = list(dict.fromkeys(cam for _, est in ests for cam in est.cameras))
-    rgb_cameras = {est.camera for _, est in ests if not est.is_sequence}
-    clips = dict(zip(cameras, (_Clip(p, threads, raw=True) for p in _camera_clips(cameras, clip))))
     keys = ("decode", "rgb_conversion", "preprocess", "inference", "estimate", "total")
     stages = {label: {k: [] for k in keys} for label, _ in ests}
-
-    def run_one(est, frames: dict, dec: dict, i: int, s: dict | None) -> None:
-        conv = 0.0
-        if est.is_sequence:
-            handed = tuple(frames[c] for c in est.cameras)
-        else:
-            handed, conv = frames[("rgb", est.camera)]
-        e = est.estimate(handed, servo_deg=_servo_angle(i) if est.uses_servo else None)
-        if s is not None:
-            decode = sum(dec[c] for c in est.cameras) + conv
-            for name, v in zip(keys, (decode, conv, e.preprocess_ms, e.inference_ms, e.latency_ms, decode + e.latency_ms)):
-                s[name].append(v)
-
-    def decode_one() -> tuple[dict, dict]:
-        frames, dec = {}, {}
-        for cam, c in clips.items():
-            frames[cam], dec[cam] = c.next()
-            if cam in rgb_cameras:
-                t0 = time.perf_counter()
-                rgb = frames[cam].to_ndarray(format="rgb24")
-                frames[("rgb", cam)] = rgb, (time.perf_counter() - t0) * 1e3
-        return frames, dec
-
+    feeds = []
     try:
-        first = decode_one()
-        for _, est in ests:  # every estimator's first call, not timed
-            run_one(est, *first, 0, None)
+        feeds = [(label, _Feed(est, clip, threads)) for label, est in ests]
+        for _, feed in feeds:  # every model's first call, not timed
+            feed.estimate()
         done, k = 0, 0
         while done < n_frames:
-            chunk = [decode_one() for _ in range(min(block, n_frames - done))]
-            for label, est in ests[k:] + ests[:k]:
-                for j, (frames, dec) in enumerate(chunk):
-                    run_one(est, frames, dec, done + j + 1, stages[label])
-            done += len(chunk)
-            k = (k + 1) % len(ests)
+            n = min(block, n_frames - done)
+            for label, feed in feeds[k:] + feeds[:k]:
+                s = stages[label]
+                for _ in range(n):
+                    dec, e = feed.estimate()
+                    for name, v in zip(keys, (dec, feed.conversion_ms, e.preprocess_ms, e.inference_ms, e.latency_ms,
+                                              dec + e.latency_ms)):
+                        s[name].append(v)
+            done += n
+            k = (k + 1) % len(feeds)
         about = {label: {"architecture": str(est.meta["architecture"]), "backend": est.backend,
                          "cameras": list(est.cameras), "handed": _handed(est)} for label, est in ests}
     finally:
-        for c in clips.values():
-            c.close()
+        for _, feed in feeds:
+            feed.close()
         for _, est in ests:
             est.close()
     out: dict[str, Any] = {"threads": threads, "frames": n_frames, "block": block}
