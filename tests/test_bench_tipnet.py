@@ -44,6 +44,8 @@ def test_bench_cli_compares_run_folders_at_one_thread(rig):
             assert x["cameras"] == ["cam0", "cam1"] and "av.VideoFrame" in x["handed"]
         else:
             assert x["cameras"] == ["cam0"] and "RGB" in x["handed"]
+    (cross,) = obj["sequence_vs_single_frame"]  # the seed network on torch over TipNet on onnxruntime
+    assert (cross["single_frame"], cross["sequence"]) == (str(rig["simple"]), "run") and cross["ratio"] > 0
 
 
 def test_compare_models_times_every_model_on_the_same_frames_in_blocks(rig):

@@ -411,7 +411,25 @@ def run_bench(
         "machine": machine(),
         "clip": clip_info,
         "ratios": ratios,
+        "sequence_vs_single_frame": _cross_model_ratios(done),
     }
+
+
+def _cross_model_ratios(rows: list[dict]) -> list[dict]:
+    """Issue 10's figure for every pair in the results: a single-frame model (the seed's) on PyTorch
+    eager over a sequence model (TipNet) on ONNX Runtime, decoded frames -> pose (p50 ``estimate``),
+    one thread, CPU."""
+    from .models import is_sequence
+
+    one = [r for r in rows if r["threads"] == 1 and r["device"] == "cpu"]
+    out = []
+    for a in (r for r in one if r["backend"] == "torch" and not is_sequence(r.get("architecture", ""))):
+        for b in (r for r in one if r["backend"] == "onnxruntime" and is_sequence(r.get("architecture", ""))):
+            if b["p50_ms"]["estimate"] > 0:
+                out.append({"single_frame": a["model"], "single_frame_backend": "torch", "sequence": b["model"],
+                            "sequence_backend": "onnxruntime", "stage": "decoded frames -> pose (p50 estimate)",
+                            "ratio": round(a["p50_ms"]["estimate"] / b["p50_ms"]["estimate"], 3)})
+    return out
 
 
 def format_table(result: dict[str, Any]) -> list[str]:
@@ -435,6 +453,9 @@ def format_table(result: dict[str, Any]) -> list[str]:
     for name, rat in result.get("ratios", {}).items():
         r = rat["torch_over_onnxruntime_1thread"]
         lines.append(f"{name}: torch / onnxruntime at 1 thread (p50): " + ", ".join(f"{k} {v}x" for k, v in r.items()))
+    for c in result.get("sequence_vs_single_frame", []):
+        lines.append(f"decoded frames -> pose, 1 thread (p50): {c['single_frame']} (torch) / {c['sequence']} "
+                     f"(onnxruntime) = {c['ratio']}x")
     return lines
 
 
