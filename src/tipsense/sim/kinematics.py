@@ -29,7 +29,7 @@ class Build:
     bend_gain_deg: float = 70.0  # static bend at 180 deg of servo, before wear
     bend_exponent: float = 1.15  # >1: the finger is stiffer at small angles (slack in the gears)
     hysteresis_deg: float = 1.5  # play width on the servo angle (loading vs unloading)
-    lag_tau_s: float = 0.06  # viscoelastic time constant of curvature following the servo
+    lag_tau_s: float = 0.1  # viscoelastic time constant of curvature following the servo
     creep_fraction: float = 0.04  # extra bend after holding a load for long (relative)
     creep_tau_s: float = 75.0
     extension_per_rad: float = 0.02  # axial extension (relative) per radian of bend
@@ -64,9 +64,9 @@ def draw_build(rng: np.random.Generator, name: str) -> Build:
         bend_gain_deg=float(rng.uniform(60.0, 80.0)),
         bend_exponent=float(rng.uniform(1.05, 1.3)),
         # centred on the fit to the real HSA platform (docs/twin.md, scripts/fit_twin.py): hysteresis
-        # 0-1.7 deg, lag and dead time below the logs' 0.1 s resolution, creep up to 6 % over ~60-90 s
+        # 0-1.7 deg, lag and dead time below what the ~0.1 s logs resolve, creep up to 6 % over ~60-90 s
         hysteresis_deg=float(rng.uniform(0.5, 2.5)),
-        lag_tau_s=float(rng.uniform(0.02, 0.1)),
+        lag_tau_s=float(rng.uniform(0.05, 0.15)),
         creep_fraction=float(rng.uniform(0.01, 0.06)),
         creep_tau_s=float(rng.uniform(50.0, 100.0)),
         extension_per_rad=float(rng.uniform(0.01, 0.03)),
