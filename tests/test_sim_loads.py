@@ -37,13 +37,15 @@ def test_tip_force_bends_a_straight_finger_like_a_cantilever_stiffer_sideways_an
     assert abs(twist[0]) < 0.05 and abs(twist[2]) > 1.0  # a push on one tube turns the tip
 
 
-def test_rest_shape_is_the_old_arc_and_truth_tip_is_forward_kinematics():
-    pos, _ = tip_pose([40.0], BUILD)
-    fk = forward_kinematics(rest_strains([40.0], BUILD), BUILD)
+def test_unloaded_shape_is_one_circular_arc_whose_kinematics_is_the_tip_pose():
+    b = Build("A", extension_per_rad=0.0, y_drift_mm=0.0, twist_deg=0.0)
+    fk = forward_kinematics(rest_strains([40.0], b), b)
+    pos, _ = tip_pose([40.0], b)
     np.testing.assert_allclose(fk["tip_p"], pos)
-    # equal strain in both segments: one circular arc through the segment ends
-    ends = fk["end_p"][0]
-    assert abs(np.linalg.norm(ends[1] - 0) - np.linalg.norm(ends[1] - ends[0]) * 2 * np.cos(np.radians(10))) < 2.0
+    # both segments bend alike: their ends lie on one circle of radius L / bend around (R, 0, 0)
+    radius = b.length_mm / np.radians(40.0)
+    for p in fk["end_p"][0]:
+        assert np.linalg.norm(p - [radius, 0, 0]) == pytest.approx(radius, abs=1e-9)
 
 
 def _scenario(condition):

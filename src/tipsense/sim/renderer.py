@@ -1,7 +1,7 @@
 """What a tip camera sees inside its bent HSA tube, rendered fast enough to record studies.
 
 Geometry: rays are sphere-traced once per build (cached) inside the tube bent as two constant
-curvature segments, at a quarter of the output resolution, on a grid of (outer, inner) segment
+curvature segments, at a sixth of the output resolution, on a grid of (outer, inner) segment
 bends in one plane, over a square that covers the image turned any way. Each traced ray keeps
 where it lands on the unrolled tube (material coordinate along the tube, negative on the base,
 and the angle around it) and how much LED light reaches it there.
