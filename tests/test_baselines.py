@@ -103,14 +103,26 @@ def test_servo_history_features_are_causal():
 
 @pytest.fixture(scope="module")
 def free_study_dataset(tmp_path_factory):
-    """Four free-motion takes of the digital twin (servo lag, hysteresis and creep), prepared as a
-    user would; tiny images, since the servo baselines never look at them."""
-    from tipsense.prepare.build import prepare_dataset
-    from tipsense.sim.study import simulate_study
+    """Four free-motion takes of the digital twin, prepared as a user would, from fingers that lag
+    their servo by 0.3 s and keep 8 deg of play (the twin's builds fitted to the real HSA platform
+    lag and play far less; a worn or heavier finger does this); tiny images, since the servo
+    baselines never look at them."""
+    import dataclasses
 
+    from tipsense.prepare.build import prepare_dataset
+    from tipsense.sim import study
+
+    def sluggish_build(rng, name):
+        return dataclasses.replace(draw_build(rng, name), hysteresis_deg=8.0, lag_tau_s=0.3)
+
+    draw_build = study.draw_build
     root = tmp_path_factory.mktemp("twin")
-    simulate_study(root / "study", trajectories=4, seconds=12.0, seed=3, size=(32, 24), progress=False,
-                   conditions=("free",))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(study, "draw_build", sluggish_build)
+        study.simulate_study(root / "study", trajectories=4, seconds=12.0, seed=3, size=(32, 24), progress=False,
+                             conditions=("free",))
+    truth = json.loads((root / "study" / "s000" / "truth" / "truth.json").read_text())
+    assert truth["build"]["lag_tau_s"] == 0.3  # the study was recorded with the sluggish fingers
     prepare_dataset([root / "study"], root / "ds", size=(16, 16), progress=False, threads=1)
     return root / "ds"
 
