@@ -1,11 +1,14 @@
-"""Training speed of SimpleCNN on this machine, and the data loader's own rate measured alone.
+"""Training speed of the default TipNet against SimpleCNN, in the same run, each with its own
+recipe (TipNet: windows of paired grey frames + servo, per-window jitter; SimpleCNN: the seed's
+224x224 colour frames with ColorJitter 0.2), and the data loader's own rate measured alone.
 
     python benchmarks/train_speed.py [--data DATASET] [--batches 8] [--threads N]
 
-Without --data it writes a 224x224 synthetic dataset (tests/synthetic_dataset.py) to a temporary
-folder. Prints human-readable lines, then one JSON line with samples/s of: the loader alone
-(memmap gather + to_unit_float + normalize), ColorJitter alone, a training step without and with
-jitter, and the loader/step ratio (how far the loader is from being the bottleneck).
+A sample is one labelled time step: one frame for SimpleCNN, one frame of each camera (plus the
+servo angle) for TipNet. Without --data it writes a synthetic dataset (tests/synthetic_dataset.py,
+224x224 colour cache and a 120x90 luma cache, as prepare writes for 480x360 cameras) to a temporary
+folder. Prints human-readable lines, then one JSON line whose ``tipnet_over_simplecnn`` is the
+ratio of training samples/s (the issue's target: at least 5x).
 """
 
 from __future__ import annotations
@@ -38,6 +41,39 @@ def rate(fn, n_batches: int, batch_size: int) -> float:
     return n_batches * batch_size / (time.perf_counter() - t)
 
 
+def tipnet_step(data: Path):
+    """One TipNet training step on a batch of windows, as train_seq trains it; returns (step,
+    scored samples per step)."""
+    from tipsense import sequences as S
+    from tipsense import train_seq as TS
+
+    seq = S.open_sequences(data)
+    takes = [seq.takes[t] for t in seq.trajectories]
+    masks = [np.ones(len(tk.t), bool) for tk in takes]
+    torch.manual_seed(0)
+    net = build_model("tipnet", input_size=seq.luma_size, servo=seq.has_servo)
+    net.set_statistics(**TS.statistics(seq, takes, masks))
+    opt = torch.optim.Adam(net.parameters(), 2e-3)
+    batcher = TS.Batcher(seq, takes, masks, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    jitter = TS.make_jitter(0.2, rng)
+    per_step = 8  # windows, train's default batch
+    net.train()
+
+    def step(i):
+        items = [(int(rng.integers(len(takes))), int(rng.integers(0, len(takes[0].t) - TS.WINDOW))) for _ in range(per_step)]
+        x, servo, valid, learn, xyz, rot = batcher.batch(items, TS.WINDOW)
+        learn[:, :TS.BURN_IN] = False
+        pos, r, _ = net(jitter(x), servo, valid)
+        loss, _, _ = TS._loss(net, pos, r, xyz, rot, learn, net.target_std)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    # a window's burn-in frames are computed but not scored: count only the scored samples
+    return step, per_step * (TS.WINDOW - TS.BURN_IN)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, help="dataset folder (default: a synthetic 224x224 one)")
@@ -52,8 +88,8 @@ def main() -> None:
         from synthetic_dataset import write_synthetic_dataset
 
         tmp = tempfile.TemporaryDirectory()
-        a.data = write_synthetic_dataset(Path(tmp.name) / "ds", trajectories=4, frames=80, size=(224, 224),
-                                         cameras=("cam0",))
+        a.data = write_synthetic_dataset(Path(tmp.name) / "ds", trajectories=4, frames=160, size=(224, 224),
+                                         luma_size=(120, 90))
     ds = D.open_dataset(a.data)
     rows = np.arange(len(ds.frames))
     bl = D.batches(rows, a.batch_size, shuffle=True, seed=0, epoch=0)
@@ -89,22 +125,30 @@ def main() -> None:
         loss.backward()
         opt.step()
 
+    tip_step, tip_samples = tipnet_step(a.data)
+    # interleaved, so a change in the shared machine's load hits both models alike
     r_load = rate(load, a.batches * 4, B)
     r_jit = rate(jit, a.batches, B)
     r_step = rate(step, a.batches, B)
-    r_step_j = rate(lambda i: step(i, True), a.batches, B)
+    r_step_j, r_tip = [], []
+    for _ in range(2):
+        r_step_j.append(rate(lambda i: step(i, True), a.batches // 2 or 1, B))
+        r_tip.append(rate(tip_step, a.batches // 2 or 1, tip_samples))
+    r_step_j, r_tip = float(np.median(r_step_j)), float(np.median(r_tip))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, images {ds.image_size[0]}x{ds.image_size[1]}, batch {B}")
     print(f"loader alone (memmap gather + to_unit_float + normalize): {r_load:9.0f} samples/s")
     print(f"ColorJitter 0.2 alone (kornia, CPU):                      {r_jit:9.0f} samples/s")
     print(f"SimpleCNN train step, no jitter:                           {r_step:9.1f} samples/s")
     print(f"SimpleCNN train step, with jitter (the recipe):            {r_step_j:9.1f} samples/s")
-    print(f"loader / train step: {r_load / r_step_j:.0f}x")
+    print(f"TipNet train step (2 cameras + servo, jitter, windows):   {r_tip:9.1f} samples/s")
+    print(f"loader / train step: {r_load / r_step_j:.0f}x;  TipNet / SimpleCNN: {r_tip / r_step_j:.1f}x")
     print(json.dumps({"benchmark": "train_speed", "model": "simplecnn", "batch_size": B,
                       "image_size": list(ds.image_size), "threads": torch.get_num_threads(),
                       "loader_samples_per_s": r_load, "jitter_samples_per_s": r_jit,
                       "train_samples_per_s": r_step, "train_with_jitter_samples_per_s": r_step_j,
-                      "loader_over_train": r_load / r_step_j}))
+                      "loader_over_train": r_load / r_step_j,
+                      "tipnet_train_samples_per_s": r_tip, "tipnet_over_simplecnn": r_tip / r_step_j}))
     if tmp is not None:
         tmp.cleanup()
 

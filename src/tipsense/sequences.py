@@ -147,15 +147,17 @@ def read_luma(seq: SequenceData, luma_index: np.ndarray) -> np.ndarray:
     return out.reshape(*luma_index.shape, *seq.luma.shape[1:])
 
 
-def windows(takes: list[Take], masks: list[np.ndarray], length: int, *, rng: np.random.Generator) -> list[tuple[int, int]]:
-    """Random (take number, start) windows covering the masked frames about once per epoch."""
+def windows(takes: list[Take], masks: list[np.ndarray], length: int, burn_in: int = 0, *,
+            rng: np.random.Generator) -> list[tuple[int, int]]:
+    """Random (take number, start) windows whose scored part (after ``burn_in``) covers the masked
+    frames about once per epoch."""
     out = []
     for k, (tk, m) in enumerate(zip(takes, masks)):
         n = len(tk.t)
         usable = int((m & tk.ok).sum())
         if usable == 0 or n < 2:
             continue
-        count = max(1, round(usable / max(1, length // 2)))  # windows overlap by half on average
+        count = max(1, round(usable / max(1, length - burn_in)))
         starts = rng.integers(0, max(1, n - length + 1), size=count)
         out += [(k, int(s)) for s in starts]
     rng.shuffle(out)

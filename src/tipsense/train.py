@@ -275,11 +275,13 @@ def train(
     servo: bool | None = None,
     temporal: str = "gru",
     orientation: bool = True,
+    arch: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train a model on a dataset folder into the run folder ``out``; returns a summary.
 
-    ``cameras``, ``servo`` (None: when the data has it), ``temporal`` and ``orientation`` apply
-    to the sequence models (TipNet); the seed's networks read ``camera`` alone.
+    ``cameras``, ``servo`` (None: when the data has it), ``temporal``, ``orientation`` and ``arch``
+    (further architecture options, e.g. TipNet's widths or pool, as in docs/models.md) apply to the
+    sequence models; the seed's networks read ``camera`` alone.
 
     With ``resume=True`` the run's own config (split, model, recipe, seed) is used and training
     continues from its last checkpoint up to ``epochs`` with the given ``patience``.
@@ -288,8 +290,8 @@ def train(
     if model.lower() not in MODELS:
         raise TipsenseError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
     # a sequence model's batch is windows of consecutive frames, not frames
-    batch_size = batch_size or (16 if is_sequence(model) else 32)
-    lr = lr or (2e-3 if is_sequence(model) else 1e-3)
+    batch_size = batch_size or (8 if is_sequence(model) else 32)
+    lr = lr or (3e-3 if is_sequence(model) else 1e-3)
     if split not in D.SPLITS:
         raise TipsenseError(f"unknown split {split!r}; choose one of {', '.join(D.SPLITS)}")
     if epochs < 1 or batch_size < 1 or patience < 1:
@@ -319,7 +321,8 @@ def train(
 
                 config = dict(model=model.lower(), split=split, jitter=float(jitter), epochs=epochs, seed=seed,
                               cameras=list(cameras or ["cam0", "cam1"]), servo=servo, temporal=temporal,
-                              orientation=bool(orientation), batch_size=batch_size, lr=lr, patience=patience)
+                              orientation=bool(orientation), arch=dict(arch or {}), batch_size=batch_size, lr=lr,
+                              patience=patience)
                 summary = train_seq.fit(dataset, work, out, config=config, resume=resume, device=dev,
                                         progress=progress, world=world)
             else:

@@ -27,12 +27,16 @@ from .fsutil import write_text_atomic
 from .models import build_model
 from .preprocess import LUMA_NAME
 
-# Windows of 48 frames (1.6 s at 30 fps): long enough to see the servo's lag and the finger's
+# Windows of 32 frames (1.1 s at 30 fps): long enough to see the servo's lag and the finger's
 # hysteresis; the first 8 frames of each only warm the state up and carry no loss, because a
 # window starts from a zero state that the live estimator only has at a take's first frame.
-WINDOW = 48
+WINDOW = 32
 BURN_IN = 8
-ROTATION_WEIGHT = 10.0  # matrix-element MSE (~rad²) against standardised position MSE
+ROTATION_WEIGHT = 1.0  # matrix-element MSE (~rad²) against standardised position MSE
+# Per-window servo perturbation in training: builds differ in gain (60-80 deg of bend at 180 deg of
+# servo) and in set, so the angle alone must not be trusted to the degree; the camera has to say.
+SERVO_GAIN_SD = 0.08
+SERVO_OFFSET_SD_DEG = 4.0
 _STATS_MAX_FRAMES = 4096
 
 
@@ -142,10 +146,10 @@ def _loss(model, pos, rot, xyz, rot_t, learn, tstd):
 
 
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
-                    progress=None, task=None) -> dict[str, float]:
+                    servo_noise: bool = True, progress=None, task=None) -> dict[str, float]:
     model.train()
     rng = np.random.default_rng([seed, epoch])
-    items = S.windows(batcher.takes, batcher.masks, WINDOW, rng=rng)
+    items = S.windows(batcher.takes, batcher.masks, WINDOW, BURN_IN, rng=rng)
     chunks = [items[i:i + batch_size] for i in range(0, len(items), batch_size)]
     if progress is not None:
         progress.reset(task, total=len(chunks))
@@ -157,6 +161,11 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
             x = jitter(x)
         learn = learn.clone()
         learn[:, :BURN_IN] = False
+        if servo is not None and servo_noise:
+            b = servo.shape[0]
+            gain = torch.from_numpy(rng.normal(1.0, SERVO_GAIN_SD, (b, 1)).astype(np.float32))
+            offset = torch.from_numpy(rng.normal(0.0, SERVO_OFFSET_SD_DEG, (b, 1)).astype(np.float32))
+            servo = servo * gain.to(servo.device) + offset.to(servo.device)
         pos, rot, _ = model(x, servo if model.use_servo else None, valid)
         loss, sse_b, n_b = _loss(model, pos, rot, xyz, rot_t, learn, tstd)
         optimizer.zero_grad(set_to_none=True)
@@ -206,8 +215,11 @@ def evaluate(model, seq: S.SequenceData, takes: list[S.Take], masks: list[np.nda
             **{f"val_rmse_{a}": float(np.sqrt(v)) for a, v in zip("xyz", mm2)}}
 
 
-def arch_options(cameras: list[str], servo: bool, temporal: str, orientation: bool) -> dict[str, Any]:
-    return {"cameras": len(cameras), "servo": bool(servo), "temporal": temporal, "orientation": bool(orientation)}
+def arch_options(config: dict[str, Any]) -> dict[str, Any]:
+    """model.json ``arch``: everything ``build_model`` needs besides the input size."""
+    extra = {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.get("arch", {}).items()}
+    return {"cameras": len(config["cameras"]), "servo": bool(config["servo"]), "temporal": config["temporal"],
+            "orientation": bool(config["orientation"]), **extra}
 
 
 def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume: bool, device: torch.device,
@@ -247,7 +259,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         raise InputError(seq.path, f"the {config['split']} split left no training or validation frames")
 
     torch.manual_seed(config["seed"])
-    arch = arch_options(config["cameras"], config["servo"], config["temporal"], config["orientation"])
+    arch = arch_options(config)
     net = build_model(config["model"], outputs=3, input_size=seq.luma_size, **arch)
     stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"])
     net.set_statistics(**stats)
@@ -286,6 +298,9 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             if stopped_early:
                 break
             t0 = time.perf_counter()
+            # cosine decay over the planned epochs, set from the epoch number so --resume continues it
+            for g in optimizer.param_groups:
+                g["lr"] = config["lr"] * 0.5 * (1 + np.cos(np.pi * epoch / config["epochs"]))
             tr = train_one_epoch(net, batcher, optimizer, batch_size=config["batch_size"], epoch=epoch,
                                  seed=config["seed"], jitter=jitter, progress=bar, task=batch_task)
             va = evaluate(net, seq, takes, masks["val"], device)

@@ -8,7 +8,9 @@ texture it has. So TipNet
   an area filter (FFmpeg's swscale, 0.04 ms for 480x360 -> 120x90; see ``preprocess.luma_small``)
   instead of an antialiased colour resize to 224x224 (the seed's 0.3 ms resize alone cost as much
   as the whole of TipNet);
-- runs a shared three-layer strided trunk over every camera, then a spatial soft-argmax: K learned
+- runs a shared three-layer trunk over every camera (a learned 4x4 patch projection, then a
+  stride-2 and a stride-1 3x3 convolution: 2.4 M multiply-adds per camera, a 15x11 map), then a
+  spatial soft-argmax: K learned
   heatmaps whose expected (u, v) image coordinates are features that move continuously with the
   base in the image (a fully connected head must learn that map, and under-reaches at the bends it
   saw least), beside a global average of the trunk's channels (brightness, leak light);
@@ -76,10 +78,12 @@ class TipNet(nn.Module):
         servo: bool = True,
         temporal: str = "gru",
         orientation: bool = True,
-        widths: tuple[int, ...] = (12, 24, 32),
+        widths: tuple[int, ...] = (16, 32, 32),
+        strides: tuple[int, ...] | None = (4, 2, 1),
         keypoints: int = 16,
         hidden: int = 64,
         pool: int = 1,
+        stem: str = "patch4",
     ):
         super().__init__()
         if temporal not in ("gru", "none"):
@@ -88,9 +92,17 @@ class TipNet(nn.Module):
             raise ValueError("TipNet predicts x, y, z (and orientation separately)")
         self.cameras, self.use_servo, self.temporal, self.orientation = int(cameras), bool(servo), temporal, bool(orientation)
         self.hidden, self.pool = int(hidden), int(pool)
+        if stem not in ("conv", "patch4"):
+            raise ValueError(f"stem must be 'conv' or 'patch4', got {stem!r}")
         layers, c_in = [], 1
-        for i, w in enumerate(widths):
-            layers.append(_conv(c_in, w, 5 if i == 0 else 3, 2))
+        strides = tuple(strides) if strides is not None else (2,) * len(tuple(widths))
+        for i, (w, st) in enumerate(zip(tuple(widths), strides)):
+            if i == 0 and stem == "patch4":
+                # a learned 4x4 patch projection: every pixel feeds the first layer once (no
+                # averaging), at the cost of one small matrix product per patch
+                layers.append(nn.Sequential(nn.Conv2d(1, w, 4, stride=4, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)))
+            else:
+                layers.append(_conv(c_in, w, 5 if i == 0 else 3, st))
             c_in = w
         self.trunk = nn.Sequential(*layers)
         width, height = input_size
