@@ -105,15 +105,16 @@ def trained_run(tmp_path_factory, study: Path) -> Path:
 
 
 def trained_tipnet(tmp_path_factory, study: Path) -> Path:
-    """TipNet (both cameras, the servo angle, GRU, orientation) trained on the tiny study's one
-    training take with the trajectory split (test take s001, never seen), once per process: about
-    20 s on one core, enough to track the bend far better than the training mean does."""
+    """TipNet (both cameras, the servo angle, GRU, orientation) trained on the tiny study, once per
+    process (about 20 s on one core). The frame split, as for ``trained_run``: each of the three
+    takes is another simulated finger build, and a model that saw one build cannot be asked to
+    track another after a few seconds of training; the test frames' labels are never trained on."""
     key = (str(study), "tipnet")
     if key not in _TRAINED:
         from tipsense.train import train
 
         root = tmp_path_factory.mktemp("trained_tipnet")
-        train(prepared_dataset(tmp_path_factory, study), root / "run", model="tipnet", split="trajectory",
+        train(prepared_dataset(tmp_path_factory, study), root / "run", model="tipnet", split="frame",
               epochs=TIPNET_EPOCHS, seed=0, device="cpu", progress=False)
         _TRAINED[key] = root / "run"
     return _TRAINED[key]

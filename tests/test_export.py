@@ -171,8 +171,8 @@ def test_tipnet_float_input_graph_gives_the_uint8_graphs_numbers(tipnet_luma, tm
 
 
 @pytest.mark.slow
-def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_test_take(tmp_path_factory, tiny_study, tmp_path):
-    """Every frame of the unseen test take, in order, the state carried: ONNX Runtime within 1e-3 mm
+def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_take(tmp_path_factory, tiny_study, tmp_path):
+    """Every frame of a whole take, in order, the state carried: ONNX Runtime within 1e-3 mm
     (and 1e-4 in the quaternion) of PyTorch, and the estimator on decoded frames equal to what
     evaluation computes from the dataset's cache."""
     import av
@@ -188,7 +188,7 @@ def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_test_take(tmp_pa
     run = trained_tipnet(tmp_path_factory, tiny_study)
     onnx_file = export_onnx(run, tmp_path / "tipnet.onnx")
     dataset = prepared_dataset(tmp_path_factory, tiny_study)
-    (take_id,) = json.loads((run / "split.json").read_text())["test"]
+    take_id = "s001"
     seq = open_sequences(dataset, ("cam0", "cam1"))
     take = seq.takes[take_id]
     model, _ = load_model(run)

@@ -157,16 +157,18 @@ def test_run_refuses_a_servo_address_it_cannot_listen_on(rig):
 
 
 @pytest.mark.slow
-def test_live_run_with_two_cameras_and_the_servo_log_tracks_an_unseen_take(tmp_path_factory, tiny_study, tmp_path):
-    """The real CLI over the test take of a simulated study: both cameras, the servo log, the exported
-    graph; the tip follows the simulator's truth far better than the training split's mean does."""
-    from deploy_helpers import trained_tipnet
+def test_live_run_with_two_cameras_and_the_servo_log_tracks_the_truth(tmp_path_factory, tiny_study, tmp_path):
+    """The real CLI over a take of a simulated study: both cameras, the servo log, the exported graph;
+    on the frames whose labels training never saw, the tip follows the simulator's truth far better
+    than the training split's mean does."""
+    from deploy_helpers import prepared_dataset, trained_tipnet
     from scipy.spatial.transform import Rotation
 
     from tipsense.export import export_onnx
 
     run = trained_tipnet(tmp_path_factory, tiny_study)
-    (take,) = json.loads((run / "split.json").read_text())["test"]
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    take = "s001"
     onnx_file = export_onnx(run, tmp_path / "tipnet.onnx")
     session = tiny_study / take
     out = tmp_path / "poses.jsonl"
@@ -178,18 +180,22 @@ def test_live_run_with_two_cameras_and_the_servo_log_tracks_an_unseen_take(tmp_p
     truth = truth[truth["camera"] == "cam0"].set_index("frame_index")
     assert list(recs["frame"]) == list(truth.index)  # one line per frame, in order
     assert recs["valid"].mean() > 0.95  # the two cameras pair within half a frame
-    # Scored from half a second after the sync flash: the live path cannot know the flash frames are
-    # no pose (evaluation masks them) and feeds them to the state, which then takes a moment to recover.
+    # Scored on the frames of the split's test part (training never saw their labels), from half a
+    # second after the sync flash: the live path cannot know the flash frames are no pose (evaluation
+    # masks them) and feeds them to the state, which then takes a moment to recover.
+    table = pd.read_parquet(dataset / "frames.parquet")
+    test_rows = table[table["cache_index"].isin(json.loads((run / "split.json").read_text())["test"])]
+    test_frames = set(test_rows.loc[(test_rows["trajectory"] == take) & (test_rows["camera"] == "cam0"), "frame_index"])
     flash = json.loads((session / "truth" / "truth.json").read_text())["flash"]
-    keep = (recs["t"] > flash["off_host_s"] + 0.5).to_numpy()
+    keep = ((recs["t"] > flash["off_host_s"] + 0.5) & recs["frame"].isin(test_frames)).to_numpy()
     got = recs.loc[keep, ["x", "y", "z"]].to_numpy()
     want = truth.loc[recs.loc[keep, "frame"], ["x", "y", "z"]].to_numpy()
-    assert keep.sum() > 100
+    assert keep.sum() > 15
     err = np.linalg.norm(got - want, axis=1).mean()
     train_mean = np.array(json.loads((run / "model.json").read_text())["targets"]["mean"])
     err_mean = np.linalg.norm(want - train_mean, axis=1).mean()  # the `mean` baseline
     print(f"live mean error {err:.2f} mm, mean baseline {err_mean:.2f} mm")
-    assert err < 0.7 * err_mean, (err, err_mean)
+    assert err < 0.4 * err_mean, (err, err_mean)
     assert np.corrcoef(got[:, 0], want[:, 0])[0, 1] > 0.9
     # Orientation: a unit quaternion per frame, closer to the truth than no rotation at all.
     q = recs.loc[keep, ["qx", "qy", "qz", "qw"]].to_numpy()
@@ -198,4 +204,4 @@ def test_live_run_with_two_cameras_and_the_servo_log_tracks_an_unseen_take(tmp_p
     ang = np.degrees((Rotation.from_quat(q) * Rotation.from_quat(q_true).inv()).magnitude()).mean()
     ang_none = np.degrees(Rotation.from_quat(q_true).magnitude()).mean()
     print(f"orientation error {ang:.2f} deg, no rotation {ang_none:.2f} deg")
-    assert ang < 0.6 * ang_none, (ang, ang_none)
+    assert ang < 0.4 * ang_none, (ang, ang_none)
