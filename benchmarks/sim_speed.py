@@ -50,19 +50,22 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
         for k in range(n_frames):
             ren.render(views[k], 2 * bends[k])
         render_fps = n_frames / (time.perf_counter() - t0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with VideoWriter(Path(tmp) / "sim.mp4", *size, 30) as vw:
             for k in range(n_frames):
                 vw.write(ren.render(views[k], 2 * bends[k], flicker=1.0), k / 30)
         fps = n_frames / (time.perf_counter() - t0)
+        # CPU time of this process: on a machine shared with other jobs, wall time counts their turns too
+        fps_cpu = n_frames / (time.process_time() - c0)
     print(f"renderer setup, first take of a build (traces its grid of shapes): {cold_s:.2f} s")
     print(f"renderer setup, each later take of that build, per camera (texture atlas): {setup_s:.2f} s")
     print(f"encode only (baseline): {enc_fps:.1f} frames/s")
     print(f"render only: {render_fps:.1f} frames/s")
     print(f"render + encode: {fps:.1f} frames/s at {size[0]}x{size[1]} on one core (target >= 150)")
+    print(f"render + encode by this process's CPU time: {fps_cpu:.1f} frames/s")
     print(f"render+encode / encode-only ratio: {fps / enc_fps:.2f}")
     out = {"benchmark": "sim_speed", "width": size[0], "height": size[1], "frames": n_frames,
-           "fps_render_encode": round(fps, 1), "fps_render": round(render_fps, 1),
+           "fps_render_encode": round(fps, 1), "fps_render_encode_cpu_time": round(fps_cpu, 1), "fps_render": round(render_fps, 1),
            "fps_encode_baseline": round(enc_fps, 1), "ratio_vs_encode": round(fps / enc_fps, 3),
            "setup_s": round(setup_s, 2), "setup_first_take_of_build_s": round(cold_s, 2), "target_fps": 150}
     print(json.dumps(out))
