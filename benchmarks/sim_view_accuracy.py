@@ -2,7 +2,8 @@
 direction) matches tracing the actual loaded shape ray by ray, at the traced resolution.
 
 Prints one line per shape, then one JSON line: the median |v| error (mm along the tube) of pixels
-where both see the wall, and the share of pixels where one sees the base and the other the wall.
+where both see the wall, and the share of pixels where one sees the base and the other the wall;
+also how much of the image the base and a marker on it take at each bend (three builds).
 """
 
 from __future__ import annotations
@@ -37,7 +38,20 @@ def main(size=(480, 360)) -> dict:
         rows.append({"shape": name, "median_v_err_mm": round(float(np.median(err)), 3),
                      "p90_v_err_mm": round(float(np.percentile(err, 90)), 3), "base_wall_mismatch": round(mismatch, 4)})
         print(rows[-1])
-    out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": rows}
+    # how much of the image the base (and a marker disc of radius 6.5 mm on it) takes, by bend
+    visible = []
+    for seed in range(3):
+        b = draw_build(np.random.default_rng(seed), "A")
+        r = CameraRenderer(b, "cam0", size, Look())
+        for bend in range(0, 71, 10):
+            v = r.low_res_fields(view_from_strains(rest_strains([float(bend)], b), b)[0])[0]
+            visible.append({"build_seed": seed, "bend_deg": bend, "base_pct": round(100 * float(np.mean(v < 0)), 2),
+                            "marker_pct": round(100 * float(np.mean(v < -(b.inner_radius_mm - 6.5))), 2)})
+    for bend in range(0, 71, 10):
+        rs = [x for x in visible if x["bend_deg"] == bend]
+        print(f"bend {bend:2d} deg: base {min(x['base_pct'] for x in rs):.1f}-{max(x['base_pct'] for x in rs):.1f} % "
+              f"of the image, marker {min(x['marker_pct'] for x in rs):.2f}-{max(x['marker_pct'] for x in rs):.2f} %")
+    out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": rows, "base_visible": visible}
     print(json.dumps(out))
     return out
 
