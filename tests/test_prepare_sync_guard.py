@@ -82,7 +82,7 @@ def _assert_refused(res, out: Path) -> str:
 def test_no_blackout_and_one_occlusion_mid_take_is_refused(take, tmp_path, length_s):
     head, rows, flash_n = _remove_blackout(take)
     n = int(round(length_s * RATE_HZ)) if length_s else flash_n  # as long as the real flash, too
-    _occlude(rows, len(rows) // 2, n)
+    _occlude(rows, int(0.6 * len(rows)), n)  # mid-take: past the middle, where no sync flash is
     _write(take, head, rows)
     out = tmp_path / "ds"
     msg = _assert_refused(_prepare(take, out), out)

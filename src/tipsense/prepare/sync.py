@@ -457,6 +457,26 @@ class Refinement:
 # say nothing about it).
 REFINE_K = 5
 REFINE_MIN_DT_S = 0.3
+# Mocap samples are smoothed (Gaussian, this many samples) before the refinement interpolates
+# them. Linear interpolation between noisy samples has noise variance (w^2 + (1-w)^2) sigma^2:
+# half as large midway between two samples as on one. Frames sit at a nearly fixed phase of the
+# mocap grid (30 against 60 Hz), so on raw samples the residual favours offsets that put frames
+# midway between samples, a bias of up to a quarter of a sample (4 ms at 60 Hz) that has nothing
+# to do with the images. Smoothed samples carry correlated noise, and the term no longer depends
+# on the phase. The kernel is symmetric, so it shifts nothing in time.
+REFINE_SMOOTH_SAMPLES = 2.0
+
+
+def _smooth_runs(t: np.ndarray, p: np.ndarray, tracked: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The tracked samples (times, positions), each run of consecutive tracked samples smoothed on
+    its own (so no kernel reaches across a gap)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    out = np.array(p, dtype=np.float64, copy=True)
+    for a, b in runs_of(tracked) if sigma > 0 else []:
+        if b - a > 1:
+            out[a:b] = gaussian_filter1d(out[a:b], sigma, axis=0, mode="nearest")
+    return t[tracked], out[tracked]
 
 
 def refine_offset(
@@ -484,7 +504,7 @@ def refine_offset(
 
     grid = offset0 + np.arange(-window_s, window_s + step_s / 2, step_s)
     tracked = np.all(np.isfinite(tip_pos), axis=1)
-    mt, tp = mocap_t[tracked], tip_pos[tracked]  # the tracked samples, once (hot loop below)
+    mt, tp = _smooth_runs(mocap_t, tip_pos, tracked, REFINE_SMOOTH_SAMPLES)  # once (hot loop below)
     total = np.zeros(grid.size)
     used = 0
     for th, f in zip(frame_t_host, features):
