@@ -19,7 +19,7 @@ def demo_run(tmp_path_factory):
     result = CliRunner().invoke(
         app,
         ["demo", "--out", str(out), "--trajectories", "5", "--seconds", "4", "--size", "96x72",
-         "--epochs", "2", "--json"],
+         "--epochs", "2", "--simplecnn-epochs", "1", "--json"],
     )
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout.strip().splitlines()[-1])
@@ -31,12 +31,15 @@ def test_demo_summary_holds_every_stage(demo_run):
     m = summary["metrics"]
     assert m["split"] == "test" and m["n_frames"] > 0
     assert set(m["rmse_mm"]) == {"x", "y", "z"}
-    assert {"mean", "werner"} <= set(summary["baselines"])
+    assert {"mean", "servo", "servo-history", "werner"} <= set(summary["baselines"])
+    assert set(summary["networks"]) == {"TipNet", "SimpleCNN"}
+    assert "orientation_deg" in summary["networks"]["TipNet"]
     assert summary["live"]["frames"] > 0 and summary["live"]["tracked_frames"] > 0
     assert any(r["backend"] == "onnxruntime" for r in summary["bench"]["results"])
-    for stage in ("simulate", "prepare", "train", "evaluate", "export", "live", "bench", "report"):
+    for stage in ("simulate", "prepare", "train_tipnet", "train_simplecnn", "evaluate", "export", "live", "bench", "report"):
         assert summary["timings_s"][stage] >= 0
     assert (out / "model.onnx").is_file() and (out / "run" / "model.safetensors").is_file()
+    assert (out / "run_simplecnn" / "model.safetensors").is_file()
 
 
 def test_demo_report_is_self_contained_with_pictures(demo_run):
@@ -46,7 +49,7 @@ def test_demo_report_is_self_contained_with_pictures(demo_run):
         assert f"## {section}" in md
     video_line = next(line for line in md.splitlines() if "(test_trajectory.mp4)" in line)
     assert not video_line.startswith("!")  # linked: Markdown would show a video as a broken image
-    for link in ("plots/sample_frames.png", "plots/live_tracking.png", "test_trajectory.mp4"):
+    for link in ("plots/sample_frames.png", "plots/live_tracking.png", "plots/error_vs_bend.png", "test_trajectory.mp4"):
         assert link in md and (out / link).is_file()
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 4  # sample frames, eval plots, live plot

@@ -1,5 +1,7 @@
 """Acceptance on the real chain: simulate -> prepare -> train -> evaluate, against the baselines.
 
+TipNet (the default) must beat the `mean` baseline by 10x, on every axis, and report orientation.
+
 SimpleCNN with the seed's full recipe (trajectory split, input normalisation, ColorJitter 0.2, base
 marker) must have a test MSE (summed over axes) at least 10x lower than the `mean` baseline, lower
 than `mean` on every axis, and a lower Euclidean error than `werner`; the frame split's test error
@@ -19,19 +21,25 @@ SIZE = (64, 64)
 TRAJECTORIES, SECONDS, EPOCHS = 10, 10.0, 12
 
 
-@pytest.mark.slow
-def test_simplecnn_full_recipe_beats_baselines(tmp_path):
-    from tipsense.baselines import evaluate_baseline
-    from tipsense.evaluate import evaluate_run
+@pytest.fixture(scope="module")
+def study_dataset(tmp_path_factory):
     from tipsense.prepare.build import prepare_dataset
     from tipsense.sim.study import simulate_study
+
+    root = tmp_path_factory.mktemp("accuracy")
+    simulate_study(root / "study", trajectories=TRAJECTORIES, seconds=SECONDS, marker=True, seed=0,
+                   size=(160, 120), progress=False)
+    prepare_dataset([root / "study"], root / "ds", size=SIZE, progress=False)
+    return root / "ds"
+
+
+@pytest.mark.slow
+def test_simplecnn_full_recipe_beats_baselines(tmp_path, study_dataset):
+    from tipsense.baselines import evaluate_baseline
+    from tipsense.evaluate import evaluate_run
     from tipsense.train import train
 
-    t0 = time.perf_counter()
-    simulate_study(tmp_path / "study", trajectories=TRAJECTORIES, seconds=SECONDS, marker=True, seed=0,
-                   size=(160, 120), progress=False)
-    ds = tmp_path / "ds"
-    prepare_dataset([tmp_path / "study"], ds, size=SIZE, progress=False)
+    ds = study_dataset
     t1 = time.perf_counter()
     kw = dict(model="simplecnn", epochs=EPOCHS, patience=EPOCHS, progress=False, device="cpu")
     train(ds, tmp_path / "traj", split="trajectory", jitter=0.2, normalize=True, **kw)
@@ -44,9 +52,29 @@ def test_simplecnn_full_recipe_beats_baselines(tmp_path):
     werner = evaluate_baseline("werner", ds, split=split)
     summary = {k: (r["mse_mm2"], r["mse_sum_mm2"], r["euclid_mm"]["mean"])
                for k, r in (("net", net), ("frame", frame), ("mean", mean), ("werner", werner))}
-    print(json.dumps(summary), f"data {t1 - t0:.0f} s, training {t2 - t1:.0f} s, rest {time.perf_counter() - t2:.0f} s")
+    print(json.dumps(summary), f"training {t2 - t1:.0f} s, rest {time.perf_counter() - t2:.0f} s")
     assert net["n_frames"] == mean["n_frames"] == werner["n_frames"]
     assert net["mse_sum_mm2"] * 10 <= mean["mse_sum_mm2"], summary
     assert all(net["mse_mm2"][a] < mean["mse_mm2"][a] for a in "xyz"), summary
     assert net["euclid_mm"]["mean"] < werner["euclid_mm"]["mean"], summary
     assert frame["mse_sum_mm2"] < net["mse_sum_mm2"], summary
+
+
+@pytest.mark.slow
+def test_tipnet_beats_the_mean_on_every_axis_and_estimates_orientation(tmp_path, study_dataset):
+    """The default model on the same real chain: both cameras, the servo angle, its state carried
+    over each unseen take, orientation reported."""
+    from tipsense.baselines import evaluate_baseline
+    from tipsense.evaluate import evaluate_run
+    from tipsense.train import train
+
+    train(study_dataset, tmp_path / "tip", epochs=15, patience=15, progress=False, device="cpu")
+    net = evaluate_run(tmp_path / "tip", report=True)
+    mean = evaluate_baseline("mean", study_dataset, split=json.loads((tmp_path / "tip" / "split.json").read_text()))
+    summary = {k: (r["mse_mm2"], r["mse_sum_mm2"]) for k, r in (("tipnet", net), ("mean", mean))}
+    print(json.dumps(summary), net.get("orientation_deg"))
+    assert net["mse_sum_mm2"] * 10 <= mean["mse_sum_mm2"], summary
+    assert all(net["mse_mm2"][a] < mean["mse_mm2"][a] for a in "xyz"), summary
+    ori = net["orientation_deg"]
+    assert 0 <= ori["median"] <= ori["p95"] < 30, ori
+    assert (tmp_path / "tip" / "report.md").is_file()

@@ -1,9 +1,10 @@
 """`tipsense demo`: the whole chain on the digital twin, for a newcomer to watch and judge.
 
-simulate a study (base marker on) -> prepare -> train SimpleCNN with the seed's recipe on a
-trajectory split -> evaluate (+ the mean and werner baselines) -> export ONNX -> run the live
-estimator over an unseen test trajectory's video -> benchmark -> report.md / report.html with an
-annotated video. Sized to finish in under 10 minutes on a 2-core machine with no GPU.
+simulate a study (base marker on, free and loaded takes) -> prepare -> train TipNet (the default)
+and SimpleCNN (the seed's recipe) on one trajectory split -> evaluate both (+ the mean, servo,
+servo-history and werner baselines, on the same split) -> export TipNet to ONNX -> run the live
+estimator over an unseen test trajectory's two videos and servo log -> benchmark both networks ->
+report.md / report.html with an annotated video. Sized for a few minutes on a 2-core machine.
 """
 
 from __future__ import annotations
@@ -27,7 +28,9 @@ class DemoConfig:
     trajectories: int = 10
     seconds: float = 12.0
     size: tuple[int, int] = (480, 360)
-    epochs: int = 12
+    epochs: int = 20  # TipNet's maximum (early stopping on the validation split)
+    simplecnn_epochs: int = 8  # the seed's network costs ~20x more per sample: fewer epochs keep the demo short
+    conditions: tuple[str, ...] = ("free", "contact", "payload", "push")
     seed: int = 0
     device: str = "auto"
     bench_frames: int = 150
@@ -78,54 +81,65 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     started = time.perf_counter()
     total = 8
 
-    t0 = _step(console, 1, total, f"simulating {cfg.trajectories} takes of {cfg.seconds:g} s at {cfg.size[0]}x{cfg.size[1]}")
+    t0 = _step(console, 1, total, f"simulating {cfg.trajectories} takes of {cfg.seconds:g} s at {cfg.size[0]}x{cfg.size[1]}"
+                                  f" ({', '.join(cfg.conditions)})")
     study = out / "study"
-    sessions = simulate_study(
-        study, trajectories=cfg.trajectories, seconds=cfg.seconds, marker=True, seed=cfg.seed, size=cfg.size
-    )
+    sessions = simulate_study(study, trajectories=cfg.trajectories, seconds=cfg.seconds, marker=True, seed=cfg.seed,
+                              size=cfg.size, conditions=cfg.conditions)
     timings["simulate"] = time.perf_counter() - t0
 
-    t0 = _step(console, 2, total, "preparing the dataset (flash sync, cleaning, labels, frame cache)")
+    t0 = _step(console, 2, total, "preparing the dataset (flash sync, cleaning, labels, frame caches)")
     dataset = out / "dataset"
     prep = prepare_dataset(sessions, dataset)
     timings["prepare"] = time.perf_counter() - t0
 
-    t0 = _step(console, 3, total, f"training SimpleCNN on a trajectory split ({cfg.epochs} epochs max)")
-    run = out / "run"
-    train(dataset, run, model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
-          epochs=cfg.epochs, seed=cfg.seed, device=cfg.device)
-    timings["train"] = time.perf_counter() - t0
+    t0 = _step(console, 3, total, f"training TipNet (both cameras, servo, recent past; {cfg.epochs} epochs max) "
+                                  f"and SimpleCNN (seed recipe, {cfg.simplecnn_epochs} epochs) on one trajectory split")
+    run, run_seed = out / "run", out / "run_simplecnn"
+    train(dataset, run, model="tipnet", split="trajectory", epochs=cfg.epochs, patience=6, seed=cfg.seed,
+          device=cfg.device)
+    timings["train_tipnet"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    train(dataset, run_seed, model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
+          epochs=cfg.simplecnn_epochs, seed=cfg.seed, device=cfg.device)
+    timings["train_simplecnn"] = time.perf_counter() - t1
 
     t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")
-    predictions = predict_dataset(run, dataset)
-    metrics = prediction_metrics(predictions, split="test")
-    write_report(run, predictions, metrics, read_model_meta(run))
+    predictions, metrics = {}, {}
+    for name, folder in (("TipNet", run), ("SimpleCNN", run_seed)):
+        predictions[name] = predict_dataset(folder, dataset)
+        metrics[name] = prediction_metrics(predictions[name], split="test")
+        write_report(folder, predictions[name], metrics[name], read_model_meta(folder))
     split = json.loads((run / "split.json").read_text())
-    # The baselines are fitted and judged on exactly the model's split.
-    baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed) for name in ("mean", "werner")}
+    # The baselines are fitted and judged on exactly the networks' split.
+    baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed)
+                 for name in ("mean", "servo", "servo-history", "werner")}
     timings["evaluate"] = time.perf_counter() - t0
 
-    t0 = _step(console, 5, total, "exporting to ONNX")
+    t0 = _step(console, 5, total, "exporting TipNet to ONNX")
     onnx_path = export_onnx(run, out / "model.onnx")
     timings["export"] = time.perf_counter() - t0
 
-    t0 = _step(console, 6, total, "running the live estimator over a test trajectory's video")
+    t0 = _step(console, 6, total, "running the live estimator over a test trajectory's two videos and servo log")
     test_traj = sorted(split["test"])[0]
     session_dir = study / test_traj
     live_out = out / "live.jsonl"
-    live_stats = run_live(onnx_path, str(session_dir / "cam0.mp4"), out=str(live_out), fast=True)
+    live_stats = run_live(onnx_path, [str(session_dir / "cam0.mp4"), str(session_dir / "cam1.mp4")],
+                          servo=str(session_dir / "servo.csv"), out=str(live_out), fast=True)
     live_track = _live_vs_truth(live_out, session_dir)
     timings["live"] = time.perf_counter() - t0
 
-    t0 = _step(console, 7, total, "benchmarking per-stage latency")
-    bench = run_bench(models=[str(run)], backends=["torch", "onnxruntime"], threads=[1], n_frames=cfg.bench_frames)
+    t0 = _step(console, 7, total, "benchmarking decoded frames -> pose for both networks")
+    bench = run_bench(models=[str(run), str(run_seed)], backends=["onnxruntime", "torch"], threads=[1],
+                      n_frames=cfg.bench_frames)
     timings["bench"] = time.perf_counter() - t0
 
     t0 = _step(console, 8, total, "writing the report and the annotated video")
     from .annotate import write_annotated_video
     from .demo_report import write_demo_report
 
-    test_pred = predictions[(predictions["trajectory"] == test_traj) & (predictions["camera"] == "cam0")]
+    tip_pred = predictions["TipNet"]
+    test_pred = tip_pred[(tip_pred["trajectory"] == test_traj) & (tip_pred["camera"] == "cam0")]
     video = write_annotated_video(session_dir / "cam0.mp4", test_pred, out / "test_trajectory.mp4")
     timings["report"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - started
@@ -134,14 +148,16 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
         "out": str(out),
         "study": {"trajectories": cfg.trajectories, "seconds": cfg.seconds, "size": list(cfg.size)},
         "prepare": prep,
-        "metrics": metrics,
+        "metrics": metrics["TipNet"],
+        "networks": metrics,
         "baselines": baselines,
         "live": {**live_stats, **live_track["summary"], "trajectory": test_traj},
         "bench": bench,
         "timings_s": timings,
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
     }
-    report_md, report_html = write_demo_report(out, summary, live=live_track["frame"], video=video)
+    report_md, report_html = write_demo_report(out, summary, live=live_track["frame"], video=video,
+                                               predictions=predictions)
     summary["report"] = {"markdown": str(report_md), "html": str(report_html)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     return summary

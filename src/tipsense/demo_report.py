@@ -60,15 +60,43 @@ def _live_plot(live: pd.DataFrame, out_png: Path) -> Path:
     return out_png
 
 
-def _error_rows(metrics: dict, baselines: dict) -> list[list[object]]:
+def _error_rows(networks: dict, baselines: dict) -> list[list[object]]:
     def row(name: str, m: dict) -> list[object]:
         mse = m["mse_mm2"]
+        ori = m.get("orientation_deg", {}).get("mean", "")
         return [name, mse["x"], mse["y"], mse["z"], m["mse_sum_mm2"],
-                m["euclid_mm"]["mean"], m["euclid_mm"]["median"], m["euclid_mm"]["p95"]]
+                m["euclid_mm"]["mean"], m["euclid_mm"]["median"], m["euclid_mm"]["p95"], ori]
 
-    rows = [row("SimpleCNN (seed recipe)", metrics)]
+    labels = {"TipNet": "TipNet (default: both cameras, servo, recent past)", "SimpleCNN": "SimpleCNN (seed recipe)"}
+    rows = [row(labels.get(name, name), m) for name, m in networks.items()]
     rows += [row(f"baseline: {name}", m) for name, m in baselines.items()]
     return rows
+
+
+def _bend_plot(predictions: dict[str, pd.DataFrame], out_png: Path, *, step: float = 10.0) -> Path:
+    """Mean Euclidean error and mean signed x error per bend bin, one line per network: a model
+    that under-reaches at large bends shows a falling signed x error there."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name, p in predictions.items():
+        bend = p["bend_deg"].abs().to_numpy()
+        err = p[["px", "py", "pz"]].to_numpy() - p[["x", "y", "z"]].to_numpy()
+        bins = np.floor(bend / step) * step + step / 2
+        df = pd.DataFrame({"bin": bins, "euclid": np.linalg.norm(err, axis=1), "dx": err[:, 0]}).groupby("bin").mean()
+        axes[0].plot(df.index, df["euclid"], marker="o", label=name)
+        axes[1].plot(df.index, df["dx"], marker="o", label=name)
+    axes[0].set_ylabel("mean Euclidean error (mm)")
+    axes[1].set_ylabel("mean signed x error (mm)")
+    axes[1].axhline(0, color="k", lw=0.6)
+    for ax in axes:
+        ax.set_xlabel("|bend| (deg)")
+        ax.legend(fontsize=8)
+    fig.suptitle("Error against bend on the test trajectories")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+    return out_png
 
 
 def _study_rows(out: Path, prep: dict) -> list[list[object]]:
@@ -96,7 +124,8 @@ def _study_rows(out: Path, prep: dict) -> list[list[object]]:
     return rows
 
 
-def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Path):
+def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Path,
+                      predictions: dict[str, pd.DataFrame] | None = None):
     plots = out / "plots"
     plots.mkdir(exist_ok=True)
     doc = Document("tipsense demo report")
@@ -125,20 +154,34 @@ def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Pa
               "Sample frames: several takes (build, lighting, wear), both cameras, mid-take")
 
     doc.heading("Accuracy on unseen trajectories (test split)")
-    metrics, baselines = summary["metrics"], summary["baselines"]
-    doc.table(["model", "MSE x (mm²)", "MSE y", "MSE z", "MSE sum", "mean error (mm)", "median", "p95"],
-              _error_rows(metrics, baselines))
-    model_mse = metrics["mse_sum_mm2"]
-    if "mean" in baselines:
-        ratio = baselines["mean"]["mse_sum_mm2"] / max(model_mse, 1e-12)
-        doc.paragraph(f"SimpleCNN's Euclidean MSE is {ratio:.1f}x lower than predicting the training mean.")
-    for png in sorted((out / "run" / "plots").glob("*.png")):
-        doc.image(png.relative_to(out), png.stem.replace("_", " "))
+    networks = summary.get("networks", {"SimpleCNN": summary["metrics"]})
+    baselines = summary["baselines"]
+    doc.table(["model", "MSE x (mm²)", "MSE y", "MSE z", "Euclidean MSE", "mean error (mm)", "median", "p95",
+               "orientation (deg)"], _error_rows(networks, baselines))
+    if "TipNet" in networks and "SimpleCNN" in networks:
+        t, c = networks["TipNet"]["mse_sum_mm2"], networks["SimpleCNN"]["mse_sum_mm2"]
+        line = f"TipNet's Euclidean MSE is {t / max(c, 1e-12):.2f}x SimpleCNN's"
+        if "servo-history" in baselines:
+            line += f" and {t / max(baselines['servo-history']['mse_sum_mm2'], 1e-12):.2f}x the servo-history baseline's"
+        doc.paragraph(line + " (the bar a camera must clear: the servo angle's recent history, no image).")
+    by_cond = networks.get("TipNet", {}).get("by_condition")
+    if by_cond:
+        rows = [[cond] + [networks[n].get("by_condition", {}).get(cond, {}).get("mse_sum_mm2", "") for n in networks]
+                + [baselines[b].get("by_condition", {}).get(cond, {}).get("mse_sum_mm2", "") for b in baselines]
+                for cond in sorted(by_cond)]
+        doc.paragraph("Euclidean MSE (mm²) by recording condition:")
+        doc.table(["condition", *networks, *(f"baseline {b}" for b in baselines)], rows)
+    if predictions:
+        doc.image(_bend_plot(predictions, plots / "error_vs_bend.png").relative_to(out), "Error against bend, both networks")
+    for folder in ("run", "run_simplecnn"):
+        for png in sorted((out / folder / "plots").glob("*.png")):
+            doc.image(png.relative_to(out), f"{folder}: {png.stem.replace('_', ' ')}")
 
     doc.heading("Live estimator")
     lv = summary["live"]
     doc.paragraph(
-        f"`tipsense run` with the exported ONNX model over trajectory {lv['trajectory']} (camera cam0): "
+        f"`tipsense run` with the exported TipNet ONNX model over trajectory {lv['trajectory']} (both cameras and "
+        f"the servo log): "
         f"{lv.get('frames', '?')} frames, {lv.get('dropped', 0)} dropped, mean error against the "
         f"simulator's truth {lv['euclid_mm_mean']:.2f} mm (p95 {lv['euclid_mm_p95']:.2f} mm) after the sync flash."
     )

@@ -261,6 +261,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     torch.manual_seed(config["seed"])
     arch = arch_options(config)
     net = build_model(config["model"], outputs=3, input_size=seq.luma_size, **arch)
+    arch = dict(net.options)  # the full architecture, defaults included
     stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"])
     net.set_statistics(**stats)
     if resume:

@@ -16,7 +16,9 @@ def demo(
     trajectories: int = typer.Option(10, "--trajectories", min=5, help="Simulated takes (60/20/20 split by take)."),
     seconds: float = typer.Option(12.0, "--seconds", min=4.0, help="Length of each take, s."),
     size: str = typer.Option("480x360", "--size", help="Camera resolution WIDTHxHEIGHT."),
-    epochs: int = typer.Option(12, "--epochs", min=1, help="Maximum training epochs (early stopping may end sooner)."),
+    epochs: int = typer.Option(20, "--epochs", min=1, help="TipNet's maximum training epochs (early stopping may end sooner)."),
+    simplecnn_epochs: int = typer.Option(8, "--simplecnn-epochs", min=1, help="SimpleCNN's training epochs (the seed's network, for comparison)."),
+    conditions: str = typer.Option("free,contact,payload,push", "--conditions", help="Scenarios mixed over the takes."),
     seed: int = typer.Option(0, "--seed", help="Random seed for the study and the training."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object (last line)."),
@@ -28,23 +30,26 @@ def demo(
     from ..demo import DemoConfig, run_demo
 
     cfg = DemoConfig(trajectories=trajectories, seconds=seconds, size=parse_size(size), epochs=epochs,
-                     seed=seed, device=device)
+                     simplecnn_epochs=simplecnn_epochs, seed=seed, device=device,
+                     conditions=tuple(c.strip() for c in conditions.split(",") if c.strip()))
     console = Console(stderr=True)
     summary = run_demo(out, cfg, console=console)
-    m = summary["metrics"]
-    table = Table(title="tipsense demo: SimpleCNN on unseen test trajectories")
-    for col in ("", "x", "y", "z"):
+    table = Table(title="tipsense demo: unseen test trajectories (Euclidean MSE = sum over axes)")
+    for col in ("", "MSE x (mm²)", "MSE y", "MSE z", "Euclidean MSE", "mean error (mm)", "p95 (mm)"):
         table.add_column(col, justify="right")
-    table.add_row("RMSE (mm)", *(f"{m['rmse_mm'][a]:.3f}" for a in "xyz"))
-    table.add_row("MSE (mm²)", *(f"{m['mse_mm2'][a]:.3f}" for a in "xyz"))
+    rows = {**summary["networks"], **{f"baseline {k}": v for k, v in summary["baselines"].items()}}
+    for name, m in rows.items():
+        table.add_row(name, *(f"{m['mse_mm2'][a]:.3f}" for a in "xyz"), f"{m['mse_sum_mm2']:.2f}",
+                      f"{m['euclid_mm']['mean']:.2f}", f"{m['euclid_mm']['p95']:.2f}")
     console.print(table)
-    ratio = summary["baselines"]["mean"]["mse_sum_mm2"] / max(m["mse_sum_mm2"], 1e-12)
-    console.print(f"mean Euclidean error {m['euclid_mm']['mean']:.2f} mm (p95 {m['euclid_mm']['p95']:.2f} mm); "
-                  f"{ratio:.1f}x lower MSE than the mean baseline")
-    onnx1 = [r for r in summary["bench"]["results"] if r["backend"] == "onnxruntime" and r["threads"] == 1]
-    if onnx1:
-        console.print(f"latency (ONNX Runtime, 1 thread): {onnx1[0]['p50_ms']['total']:.2f} ms per frame end to end, "
-                      f"{onnx1[0]['fps']:.0f} frames/s")
+    tip = summary["networks"]["TipNet"]
+    if tip.get("orientation_deg"):
+        console.print(f"TipNet orientation error {tip['orientation_deg']['mean']:.2f} deg mean "
+                      f"(p95 {tip['orientation_deg']['p95']:.2f})")
+    for r in summary["bench"]["results"]:
+        p50 = r["p50_ms"]
+        console.print(f"latency {Path(r['model']).name} ({r['backend']}, {r['threads']} thread): decoded frames -> pose "
+                      f"{p50['total'] - p50['decode']:.2f} ms")
     lv = summary["live"]
     console.print(f"live run over {lv['trajectory']}: {lv['euclid_mm_mean']:.2f} mm mean error vs truth")
     console.print(f"total {summary['timings_s']['total']:.0f} s; report: {summary['report']['html']}")

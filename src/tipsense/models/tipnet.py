@@ -86,6 +86,12 @@ class TipNet(nn.Module):
         stem: str = "patch4",
     ):
         super().__init__()
+        # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
+        # when a default changes)
+        self.options = {"cameras": int(cameras), "servo": bool(servo), "temporal": temporal,
+                        "orientation": bool(orientation), "widths": [int(w) for w in widths],
+                        "strides": None if strides is None else [int(v) for v in strides],
+                        "keypoints": int(keypoints), "hidden": int(hidden), "pool": int(pool), "stem": stem}
         if temporal not in ("gru", "none"):
             raise ValueError(f"temporal must be 'gru' or 'none', got {temporal!r}")
         if outputs != 3:
