@@ -222,6 +222,39 @@ def _save_model_atomic(run: Path, model: nn.Module, meta: dict[str, Any]) -> Non
         tmp.rmdir()
 
 
+def record_epoch(work: Path | None, net: nn.Module, optimizer, *, state: dict[str, Any], history: list[dict[str, Any]],
+                 meta: dict[str, Any], patience: int, world: int, device: torch.device,
+                 checkpoint: dict[str, Any]) -> bool:
+    """After an epoch (its row last in ``history``): early-stopping bookkeeping in ``state`` and,
+    where ``work`` is given (the writing rank), the best weights, model.json, metrics.csv and the
+    checkpoint (``checkpoint`` adds to it what --resume needs). Returns whether to stop early.
+
+    Early stopping watches the validation MSE in mm² (the seed's figure), not the standardised
+    loss: an axis that barely moves (small std) would otherwise dominate with its noise."""
+    rec = history[-1]
+    improved = state["best_val_mse"] is None or rec["val_mse"] < state["best_val_mse"]
+    if improved:
+        state.update(best_val_mse=rec["val_mse"], best_epoch=rec["epoch"], bad_epochs=0)
+    else:
+        state["bad_epochs"] += 1
+    state["epoch"] = rec["epoch"]
+    stopped_early = state["bad_epochs"] >= patience
+    if work is None:
+        return stopped_early
+    meta["training"] = {"epochs_run": rec["epoch"], "best_epoch": state["best_epoch"],
+                        "best_val_mse_mm2": state["best_val_mse"], "stopped_early": stopped_early,
+                        "world_size": world, "device": device.type}
+    if improved:
+        _save_model_atomic(work, net, meta)
+    else:  # keep the best weights, but record how far training went
+        old = json.loads((work / "model.json").read_text())
+        old["training"] = meta["training"]
+        write_text_atomic(work / "model.json", json.dumps(old, indent=2) + "\n")
+    _write_metrics(work, history)
+    _save_checkpoint(work, net, optimizer, {**state, **checkpoint})
+    return stopped_early
+
+
 def _write_metrics(run: Path, rows: list[dict[str, Any]]) -> None:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=METRICS_COLUMNS, lineterminator="\n")
@@ -427,29 +460,10 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
             rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"],
                    "seconds": time.perf_counter() - t0}
             history.append(rec)
-            # early stopping on the validation MSE in mm² (the seed's figure), not on the standardised
-            # loss: an axis that barely moves (small std) would otherwise dominate with its noise
-            improved = state["best_val_mse"] is None or va["val_mse"] < state["best_val_mse"]
-            if improved:
-                state.update(best_val_mse=va["val_mse"], best_epoch=epoch + 1, bad_epochs=0)
-            else:
-                state["bad_epochs"] += 1
-            state["epoch"] = epoch + 1
-            stopped_early = state["bad_epochs"] >= config["patience"]
-            if main:
-                meta["training"] = {"epochs_run": epoch + 1, "best_epoch": state["best_epoch"],
-                                    "best_val_mse_mm2": state["best_val_mse"], "stopped_early": stopped_early,
-                                    "world_size": world, "device": device.type}
-                if improved:
-                    _save_model_atomic(work, net, meta)
-                else:  # keep the best weights, but record how far training went
-                    old = json.loads((work / "model.json").read_text())
-                    old["training"] = meta["training"]
-                    write_text_atomic(work / "model.json", json.dumps(old, indent=2) + "\n")
-                _write_metrics(work, history)
-                _save_checkpoint(work, net, optimizer, {
-                    **state, "config": config, "normalization": norm, "targets": targets,
-                    "dataset": meta["dataset"]})
+            stopped_early = record_epoch(work if main else None, net, optimizer, state=state, history=history,
+                                         meta=meta, patience=config["patience"], world=world, device=device,
+                                         checkpoint={"config": config, "normalization": norm, "targets": targets,
+                                                     "dataset": meta["dataset"]})
             bar.update(ep_task, completed=epoch + 1,
                        description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
                                    f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")

@@ -228,7 +228,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from .train import _load_checkpoint, _read_metrics, _save_checkpoint, _save_model_atomic, _write_metrics
+    from .train import _load_checkpoint, _read_metrics, record_epoch
 
     if world > 1:
         raise TipsenseError(f"{config['model']} trains in one process (its windows are not sharded over ranks "
@@ -307,26 +307,11 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             va = evaluate(net, seq, takes, masks["val"], device)
             rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
             history.append(rec)
-            improved = state["best_val_mse"] is None or va["val_mse"] < state["best_val_mse"]
-            if improved:
-                state.update(best_val_mse=va["val_mse"], best_epoch=epoch + 1, bad_epochs=0)
-            else:
-                state["bad_epochs"] += 1
-            state["epoch"] = epoch + 1
-            stopped_early = state["bad_epochs"] >= config["patience"]
-            meta["training"] = {"epochs_run": epoch + 1, "best_epoch": state["best_epoch"],
-                                "best_val_mse_mm2": state["best_val_mse"], "stopped_early": stopped_early,
-                                "world_size": 1, "device": device.type}
-            if improved:
-                _save_model_atomic(work, net, meta)
-            else:
-                old = json.loads((work / "model.json").read_text())
-                old["training"] = meta["training"]
-                write_text_atomic(work / "model.json", json.dumps(old, indent=2) + "\n")
-            _write_metrics(work, history)
-            _save_checkpoint(work, net, optimizer, {**state, "config": config, "statistics": stats,
-                                                    "normalization": meta["normalization"], "targets": meta["targets"],
-                                                    "dataset": meta["dataset"]})
+            stopped_early = record_epoch(work, net, optimizer, state=state, history=history, meta=meta,
+                                         patience=config["patience"], world=1, device=device,
+                                         checkpoint={"config": config, "statistics": stats,
+                                                     "normalization": meta["normalization"], "targets": meta["targets"],
+                                                     "dataset": meta["dataset"]})
             bar.update(ep_task, completed=epoch + 1,
                        description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
                                    f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")
