@@ -32,6 +32,25 @@ def position_metrics(true: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
     }
 
 
+QUAT = ("qx", "qy", "qz", "qw")
+
+
+def orientation_metrics(q_true: np.ndarray, q_pred: np.ndarray) -> dict[str, float]:
+    """Geodesic angle (deg) between true and predicted rotations (quaternions qx, qy, qz, qw):
+    2 acos |<q1, q2>|, so q and -q are the same rotation."""
+    a = np.asarray(q_true, np.float64)
+    b = np.asarray(q_pred, np.float64)
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    ang = np.degrees(2 * np.arccos(np.clip(np.abs((a * b).sum(1)), 0.0, 1.0)))
+    ok = np.isfinite(ang)
+    ang = ang[ok]
+    if ang.size == 0:
+        return {"mean": float("nan"), "median": float("nan"), "p95": float("nan"), "n_frames": 0}
+    return {"mean": float(ang.mean()), "median": float(np.median(ang)), "p95": float(np.percentile(ang, 95)),
+            "n_frames": int(ang.size)}
+
+
 def prediction_metrics(pred: pd.DataFrame, *, split: str = "test") -> dict[str, Any]:
     """The `evaluate --json` object from a predict_dataset() frame (columns x..z and px..pz)."""
     true_cols, pred_cols = list(AXES), [f"p{a}" for a in AXES]
@@ -40,6 +59,8 @@ def prediction_metrics(pred: pd.DataFrame, *, split: str = "test") -> dict[str, 
         str(tid): position_metrics(g[true_cols].to_numpy(), g[pred_cols].to_numpy())
         for tid, g in pred.groupby("trajectory", sort=True)
     }
+    if all(f"p{c}" in pred for c in QUAT) and all(c in pred for c in QUAT):
+        out["orientation_deg"] = orientation_metrics(pred[list(QUAT)].to_numpy(), pred[[f"p{c}" for c in QUAT]].to_numpy())
     by_condition = condition_metrics(pred)
     if by_condition is not None:
         out["by_condition"] = by_condition
