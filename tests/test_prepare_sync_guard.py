@@ -185,3 +185,26 @@ def test_demo_report_shows_each_takes_sync_error_from_prepare(tiny_study, tmp_pa
     rows = {r[0]: r for r in _study_rows(tmp_path, prep)}
     assert rows["s000"][8] == 1.2 and rows["s000"][9] == "flash+refine, 0.93" and rows["s000"][10] == "10/12"
     assert rows["s001"][8] == "" and rows["s001"][7] == ""  # not prepared: nothing claimed
+
+
+def test_held_pixels_are_retimed_between_the_frames_they_were_coded_in():
+    """A codec that copies a pixel until its change exceeds the quantiser makes images lag; the
+    re-timed thumbnails follow the scene instead (and keep every coded value as it was)."""
+    from tipsense.prepare.sync import undo_held_pixels
+
+    t = 1.7e9 + np.arange(90) / 30.0  # epoch-like host clock
+    scene = 20 * np.sin(2.0 * (t - t[0])[:, None] + np.linspace(0, 3, 16)[None, :])  # 16 pixels
+    held = scene.copy()
+    for k in range(1, len(t)):  # skip the update while the change stays below 2 grey levels
+        small = np.abs(scene[k] - held[k - 1]) < 2.0
+        held[k, small] = held[k - 1, small]
+    fixed = undo_held_pixels(t, held.reshape(len(t), 4, 4).astype(np.float32)).reshape(len(t), -1)
+    coded = np.vstack([np.ones((1, 16), bool), held[1:] != held[:-1]])
+    assert np.allclose(fixed[coded], held[coded], atol=1e-4)
+    # Where the scene moves (not at its turning points, where a held pixel may never be coded
+    # again before the scene comes back) the lag is gone.
+    moving = np.abs(np.gradient(scene, t, axis=0)) > 20.0
+    moving[-5:] = False  # after the last coding there is nothing to interpolate toward
+    err_held = np.sqrt(np.mean((held - scene)[moving] ** 2))
+    err_fixed = np.sqrt(np.mean((fixed - scene)[moving] ** 2))
+    assert err_fixed < 0.25 * err_held, (err_fixed, err_held)

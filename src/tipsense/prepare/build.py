@@ -307,7 +307,7 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
         usable[max(0, f.drop_frame - 1) : f.drop_frame + 3] = False
         if usable.sum() < 30:
             continue
-        feats.append(sync.image_features(st.thumbs[usable]))
+        feats.append(sync.image_features(sync.undo_held_pixels(st.t, st.thumbs)[usable]))
         times.append(st.t[usable])
     ref = sync.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
     if ref is not None and ref.sharpness > 0.02:

@@ -428,6 +428,37 @@ def describe_flash(cams: dict[str, CameraFlash], mocap: MocapFlash | None) -> st
     return "; ".join(parts)
 
 
+def undo_held_pixels(t: np.ndarray, thumbs: np.ndarray) -> np.ndarray:
+    """Thumbnails with the video codec's held pixels re-timed: each pixel interpolated in time
+    between the frames where it changed.
+
+    An H.264 encoder skips blocks whose change is below its quantiser and copies them from the
+    previous frame, bit for bit; a copied pixel shows the scene as it was when last coded. In a
+    low-contrast scene most blocks are copied most of the time (median pixel unchanged in 60-80 %
+    of the simulator's frames), so the decoded images lag the scene and the refinement read that
+    lag as clock offset (+7 ms on one demo take). A pixel that changed was coded in that frame;
+    between two such frames the scene moved on smoothly, so linear interpolation between them
+    estimates what the camera saw.
+    """
+    n = len(t)
+    t = np.asarray(t, dtype=np.float64)
+    t = (t - t[0]).astype(np.float32)  # relative: host clocks can be epoch seconds
+    flat = np.asarray(thumbs, dtype=np.float32).reshape(n, -1)
+    coded = np.ones(flat.shape, dtype=bool)
+    coded[1:] = flat[1:] != flat[:-1]
+    k = np.arange(n, dtype=np.int32)[:, None]
+    last = np.maximum.accumulate(np.where(coded, k, np.int32(0)), axis=0)  # frame each pixel was last coded in
+    nxt = np.minimum.accumulate(np.where(coded, k, np.int32(n))[::-1], axis=0)[::-1]  # ... and next coded in
+    nxt_in = np.minimum(nxt, n - 1)
+    tl, tn, tk = t[last], t[nxt_in], t[:, None]
+    # Coded pixels and those never coded again keep their value (w = 0); a held pixel's value is
+    # its value when last coded, bit for bit, so it moves toward its next coded value.
+    held = ~coded & (nxt < n)
+    w = np.where(held, (tk - tl) / np.where(held, tn - tl, np.float32(1)), np.float32(0))
+    out = flat + w * (np.take_along_axis(flat, nxt_in, axis=0) - flat)
+    return out.reshape(np.shape(thumbs))
+
+
 def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
     """Low-dimensional image features: the leading principal components of the thumbnails.
 
