@@ -162,6 +162,10 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
     tip_p, tip_q = tip_pose_from_strains(strains_m, build)
     base_p, base_q = draw_base_pose(rng)
     in_flash = (t_host >= plan.flash_on_s) & (t_host <= plan.flash_off_s)
+    # A random occlusion touching the blackout lengthens it, and prepare then (rightly) refuses the
+    # take as a flash whose length disagrees between the streams. A lab starts a take with the
+    # finger in clear view, so the twin keeps random gaps 0.25 s away from the flash.
+    near_flash = (t_host >= plan.flash_on_s - 0.25) & (t_host <= plan.flash_off_s + 0.25)
     bodies, tracked = {}, {}
     for name in ("tip", "base"):
         if name == "tip":
@@ -170,7 +174,7 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
             p, q = np.tile(base_p, (n_m, 1)), np.tile(base_q, (n_m, 1))
         p, q = add_noise(p, q, rng, pos_sigma_mm=plan.pos_noise_mm, rot_sigma_deg=plan.rot_noise_deg)
         lost = untracked_mask(n_m, rng, dropout_rate=plan.dropout_rate, gap_rate=plan.gap_rate, gap_length=plan.gap_length)
-        tracked[name] = ~(lost | in_flash)
+        tracked[name] = ~((lost & ~near_flash) | in_flash)
         err = rng.uniform(0.08, 0.25) * (1 + 0.2 * rng.standard_normal(n_m)) ** 2
         bodies[name] = (p, q, err, tracked[name])
     start = f"2024-{rng.integers(1, 13):02d}-{rng.integers(1, 29):02d} {rng.integers(1, 13):02d}.{rng.integers(0, 60):02d}.{rng.integers(0, 60):02d}.{rng.integers(0, 1000):03d} {rng.choice(['AM', 'PM'])}"
