@@ -320,21 +320,11 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
             refine_frames=ref.n_frames,
             uncertainty_s=half,
         )
-    elif ref is not None and ref.at_edge and ref.contrast > EDGE_CONTRAST:
-        # The residual falls steadily toward one end of the window. The window is a hard bound
-        # (the flash edges), so the offset lies at that end of what the flash allows.
-        ref.offset_s = float(np.clip(ref.offset_s, off_lo, off_hi))
-        result.update(
-            mocap_to_host_s=ref.offset_s,
-            method="flash+refine-edge",
-            refine_shift_s=ref.offset_s - flash_offset,
-            refine_sharpness=ref.sharpness,
-            refine_contrast=ref.contrast,
-            refine_frames=ref.n_frames,
-            uncertainty_s=half,
-        )
     else:
-        # Too little motion to refine: the flash estimate stands, good to +-half its window.
+        # No minimum inside the window (too little motion, or a residual still falling at one
+        # end): the flash estimate stands, good to +-half its window. Taking the end the residual
+        # falls toward was tried and rejected: on loaded takes (payload, push) the residual can
+        # slope the wrong way, and the window's middle bounds the error by half its width.
         result.update(
             mocap_to_host_s=flash_offset,
             method="flash",
@@ -342,11 +332,6 @@ def _sync(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarray, offs
             uncertainty_s=half,
         )
     return result, lit
-
-
-# A residual sloping by more than this (relative) toward an end of the flash window is evidence
-# that the offset sits at that end; a flatter one says nothing (the flash midpoint stands).
-EDGE_CONTRAST = 0.1
 
 
 def _sync_refusal(ls: LoadedSession, err: InputError, cam_flash, mocap_flash, min_confidence: float) -> InputError:

@@ -481,8 +481,6 @@ class Refinement:
     residual: np.ndarray
     sharpness: float  # (edge residual - minimum) / minimum: how clearly the curve has a minimum; 0 if none inside
     n_frames: int
-    at_edge: bool = False  # the residual is lowest at an end of the window (still falling there)
-    contrast: float = 0.0  # (largest - smallest residual) / smallest: how strongly the curve slopes
 
 
 # Neighbours in image space that vote on a frame's pose, and how far apart in time a neighbour
@@ -574,13 +572,11 @@ def refine_offset(
             best += 0.5 * step_s * (y0 - y2) / den
     edge = 0.5 * (total[0] + total[-1])
     sharp = float((edge - total[g]) / max(total[g], 1e-12))
-    at_edge = g <= 1 or g >= grid.size - 2
-    if at_edge:
-        # The residual is still falling at the end of the window: no minimum inside it.
+    if g <= 1 or g >= grid.size - 2:
+        # The residual is still falling at the end of the window: no minimum inside it, so the
+        # curve says nothing about where in the window the offset is (the flash estimate stands).
         sharp = 0.0
-    contrast = float((total.max() - total[g]) / max(total[g], 1e-12))
-    return Refinement(offset_s=best, grid_s=grid, residual=total, sharpness=sharp, n_frames=used,
-                      at_edge=at_edge, contrast=contrast)
+    return Refinement(offset_s=best, grid_s=grid, residual=total, sharpness=sharp, n_frames=used)
 
 
 def _tracked_between(t: np.ndarray, tracked: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
