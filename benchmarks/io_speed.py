@@ -20,7 +20,7 @@ import numpy as np
 from tipsense.io.motive import read_motive
 from tipsense.io.video import open_video
 
-SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "samples" / "motive" / "neuma-script__pool-experiment__optitrack.csv"
+SAMPLE = Path(__file__).resolve().parents[1] / "tests" / "data" / "motive" / "neuma-script__pool-experiment__optitrack.csv"
 
 
 def make_video(path: Path, n: int, w: int = 480, h: int = 360, fps: int = 30, *, preset: str = "veryfast", noise: float = 6.0) -> None:
