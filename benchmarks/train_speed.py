@@ -65,7 +65,7 @@ def tipnet_step(data: Path):
         x, servo, valid, learn, xyz, rot = batcher.batch(items, TS.WINDOW)
         learn[:, :TS.BURN_IN] = False
         pos, r, _ = net(jitter(x), servo, valid)
-        loss, _, _ = TS._loss(net, pos, r, xyz, rot, learn, net.target_std)
+        loss, _, _ = TS._loss(pos, r, xyz, rot, learn, net.target_std)
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -134,7 +134,9 @@ class Batcher:
         return x, servo, valid, learn, xyz, rot
 
 
-def _loss(model, pos, rot, xyz, rot_t, learn, tstd):
+def _loss(pos, rot, xyz, rot_t, learn, tstd):
+    """Standardised position MSE plus rotation-matrix MSE over the frames in ``learn``; also the
+    per-axis squared-error sums and the frame count (for the epoch's train MSE)."""
     w = learn.float()
     n = w.sum().clamp_min(1.0)
     err_pos = ((pos - xyz) / tstd).pow(2)  # (B, T, 3) standardised
@@ -167,7 +169,7 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
             offset = torch.from_numpy(rng.normal(0.0, SERVO_OFFSET_SD_DEG, (b, 1)).astype(np.float32))
             servo = servo * gain.to(servo.device) + offset.to(servo.device)
         pos, rot, _ = model(x, servo if model.use_servo else None, valid)
-        loss, sse_b, n_b = _loss(model, pos, rot, xyz, rot_t, learn, tstd)
+        loss, sse_b, n_b = _loss(pos, rot, xyz, rot_t, learn, tstd)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
