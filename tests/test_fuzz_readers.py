@@ -14,6 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from motive_helpers import assert_same_take
+
 from tipsense.errors import InputError
 from tipsense.io.inspect import inspect_motive
 from tipsense.io.motive import read_motive
@@ -129,17 +131,6 @@ def read_or_input_error(path):
     return take
 
 
-def same_take(a, b) -> None:
-    assert a.meta["frames"] == b.meta["frames"]
-    for kind in ("rigid_bodies", "rigid_body_markers", "markers"):
-        da, db = getattr(a, kind), getattr(b, kind)
-        assert list(da) == list(db)
-        for name in da:
-            for col in ("frame", "t", "x", "y", "z", "qx", "qy", "qz", "qw"):
-                if col in da[name]:
-                    np.testing.assert_array_equal(da[name][col].to_numpy(), db[name][col].to_numpy(), err_msg=f"{name}.{col}")
-
-
 @functools.lru_cache(maxsize=None)
 def original(path):
     return read_motive(path)
@@ -152,7 +143,9 @@ def test_motive_encodings_and_line_endings_parse_the_same(motive_samples, tmp_pa
     lines = sample_lines(motive_samples, name)
     f = tmp_path / "re-saved.csv"
     f.write_bytes(encode(lines, newline, encoding, np.random.default_rng(seed)))
-    same_take(original(motive_samples / name), read_motive(f))
+    a, b = original(motive_samples / name), read_motive(f)
+    assert a.meta["frames"] == b.meta["frames"]
+    assert_same_take(a, b, atol=0, rtol=0)
 
 
 @FUZZ

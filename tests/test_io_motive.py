@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from motive_helpers import assert_same_take
+
 from tipsense.errors import InputError
 from tipsense.io.motive import apply_length_units, read_motive
 
@@ -38,16 +40,6 @@ def write_rows(path, rows, *, quoting=csv.QUOTE_MINIMAL, newline="\n"):
 def write_text(path, text):
     path.write_bytes(text.encode("utf-8"))
     return path
-
-
-def assert_same_take(a, b, *, atol=1e-9):
-    for kind in ("rigid_bodies", "rigid_body_markers", "markers"):
-        da, db = getattr(a, kind), getattr(b, kind)
-        assert list(da) == list(db)
-        for name in da:
-            for col in ("frame", "t", "x", "y", "z", "qx", "qy", "qz", "qw"):
-                if col in da[name]:
-                    np.testing.assert_allclose(da[name][col], db[name][col], atol=atol, err_msg=f"{name}.{col}")
 
 
 # --- the real samples -------------------------------------------------------------------------
