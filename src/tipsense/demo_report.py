@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from .document import Document  # noqa: E402
@@ -76,8 +77,6 @@ def _error_rows(networks: dict, baselines: dict) -> list[list[object]]:
 def _bend_plot(predictions: dict[str, pd.DataFrame], out_png: Path, *, step: float = 10.0) -> Path:
     """Mean Euclidean error and mean signed x error per bend bin, one line per network: a model
     that under-reaches at large bends shows a falling signed x error there."""
-    import numpy as np
-
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for name, p in predictions.items():
         bend = p["bend_deg"].abs().to_numpy()

@@ -8,6 +8,7 @@ Keeping these in one module is what makes the estimator's output equal evaluatio
 
 from __future__ import annotations
 
+import av
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -77,8 +78,6 @@ def luma_size(width: int, height: int, factor: int = LUMA_FACTOR) -> tuple[int, 
 
 def luma_small(frame, size: tuple[int, int]) -> np.ndarray:
     """A decoded frame (``av.VideoFrame``, uint8 HxW grey or HxWx3 RGB) -> uint8 (height, width) luma."""
-    import av
-
     width, height = size
     if isinstance(frame, np.ndarray):
         if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):

@@ -112,25 +112,22 @@ class Batcher:
         self.rot = [_rotation_targets(tk.quat) for tk in takes]
         self.servo = [_servo(tk) if tk.servo is not None else None for tk in takes]
 
-    def window(self, k: int, start: int, length: int):
-        tk = self.takes[k]
-        sl = slice(start, min(start + length, len(tk.t)))
-        return tk, sl
-
     def batch(self, items: list[tuple[int, int]], length: int):
-        spans = [self.window(k, s, length) for k, s in items]
-        t_len = min(sl.stop - sl.start for _, sl in spans)
-        spans = [(tk, slice(sl.start, sl.start + t_len)) for tk, sl in spans]
-        idx = np.stack([tk.luma_index[sl] for tk, sl in spans])  # (B, T, cams)
+        """(take number, start) windows -> tensors of shape (B, T, ...); a take shorter than
+        ``length`` shortens every window of the batch to its own length."""
+        t_len = min(length, *(len(self.takes[k].t) - s for k, s in items))
+        parts = [(k, slice(s, s + t_len)) for k, s in items]
+
+        def stack(per_take):
+            return torch.from_numpy(np.stack([per_take(k)[sl] for k, sl in parts])).to(self.device)
+
+        idx = np.stack([self.takes[k].luma_index[sl] for k, sl in parts])  # (B, T, cams)
         x = torch.from_numpy(S.read_luma(self.seq, idx)).to(self.device).float().div_(255.0)
-        ks = [k for k, _ in items]
-        valid = torch.from_numpy(np.stack([tk.ok[sl] for tk, sl in spans])).to(self.device)
-        learn = torch.from_numpy(np.stack([(tk.ok & self.masks[k])[sl] for k, (tk, sl) in zip(ks, spans)])).to(self.device)
-        xyz = torch.from_numpy(np.nan_to_num(np.stack([tk.xyz[sl] for tk, sl in spans]))).to(self.device)
-        rot = torch.from_numpy(np.stack([self.rot[k][sl] for k, (_, sl) in zip(ks, spans)])).to(self.device)
-        servo = None
-        if self.servo[0] is not None:
-            servo = torch.from_numpy(np.stack([self.servo[k][sl] for k, (_, sl) in zip(ks, spans)])).to(self.device)
+        valid = stack(lambda k: self.takes[k].ok)
+        learn = stack(lambda k: self.takes[k].ok & self.masks[k])
+        xyz = torch.nan_to_num(stack(lambda k: self.takes[k].xyz))
+        rot = stack(lambda k: self.rot[k])
+        servo = stack(lambda k: self.servo[k]) if self.servo[0] is not None else None
         return x, servo, valid, learn, xyz, rot
 
 

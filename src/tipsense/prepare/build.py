@@ -19,7 +19,7 @@ from .. import __version__
 from ..errors import InputError, OutputExistsError, TipsenseError, warn
 from ..fsutil import atomic_dir, open_npy_memmap
 from ..io.units import UNIT_NAMES
-from ..io.video import RAW_SUFFIXES, open_video
+from ..io.video import RAW_SUFFIXES
 from ..preprocess import LUMA_FACTOR, LUMA_NAME, RESIZE_NAME, luma_size, luma_small, resize_frame
 from . import clean, sync
 
@@ -84,6 +84,7 @@ class LoadedSession:
     tip_name: str
     base_name: str
     cams: dict = field(default_factory=dict)  # name -> (source, frame_count)
+    source_size: tuple[int, int] = (0, 0)  # (width, height) of the first camera's video
     units: object = None  # tipsense.io.units.UnitChoice: the export's unit and why
 
 
@@ -153,7 +154,7 @@ def _load(folder: Path, sid: str, tip: str, base: str, units: str | None = None)
     if not tracked.any():
         raise InputError(s.mocap_file, f"rigid body {tip_name!r} is never tracked")
     servo = read_servo(s.servo_file) if s.servo_file is not None else None
-    cams = {}
+    cams, source_size = {}, None
     for cam, src in sorted(s.cameras.items()):
         with open_video(src.video, src.pts) as v:
             n = v.frame_count
@@ -161,9 +162,10 @@ def _load(folder: Path, sid: str, tip: str, base: str, units: str | None = None)
                 n = len(open_video(src.video, src.pts).timestamps())
             if v.width < 16 or v.height < 16:
                 raise InputError(src.video, f"frame size {v.width}x{v.height} too small")
+            source_size = source_size or (int(v.width), int(v.height))
         cams[cam] = (src, int(n))
     return LoadedSession(id=sid, session=s, take=take, tip=tip_df, base=base_df, servo=servo, tip_name=tip_name,
-                         base_name=base_name, cams=cams, units=mocap_units)
+                         base_name=base_name, cams=cams, units=mocap_units, source_size=source_size)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -573,9 +575,7 @@ def prepare_dataset(
         images = open_npy_memmap(tmp / "cache" / "images.npy", np.uint8, (total, h, w, 3))  # full disk: ENOSPC, not SIGBUS
         # One luma cache size for the whole dataset, from the first camera's source size (swscale
         # brings any other source size to it).
-        first_src = next(iter(loaded[0].cams.values()))[0]
-        with open_video(first_src.video, first_src.pts) as v0:
-            lw, lh = luma_size(v0.width, v0.height)
+        lw, lh = luma_size(*loaded[0].source_size)
         luma = open_npy_memmap(tmp / "cache" / "luma.npy", np.uint8, (total, lh, lw))
         cursor = 0
         with bar:
