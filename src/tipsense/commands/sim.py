@@ -23,14 +23,21 @@ def simulate(
         help="Load scenarios mixed over the takes (take i gets the i-th, cycling): free, contact "
              "(an object in the finger's path), payload (a mass at the tip), push (brief tip forces). "
              "'free' alone gives a study with no loads."),
+    ambient: float = typer.Option(
+        None, "--ambient",
+        help="Room light leaking into every take (0 dark .. 1 daylight; default studies draw 0..1.2 per take). "
+             "A value such as 4 records a room brighter than any default study."),
+    wear: float = typer.Option(
+        None, "--wear", help="Wear of every take's finger, 0 new .. 1 worn out (default: grows over each build's takes)."),
 ):
     """Record a simulated study with the digital twin of the rig."""
     from ..sim.loads import parse_conditions
     from ..sim.study import simulate_study
 
+    look = {k: v for k, v in (("ambient", ambient), ("wear", wear)) if v is not None}
     sessions = simulate_study(
         out, trajectories=trajectories, seconds=seconds, marker=marker, seed=seed, size=parse_size(size),
-        conditions=parse_conditions(conditions),
+        conditions=parse_conditions(conditions), look=look or None,
     )
     typer.echo(f"wrote {len(sessions)} sessions to {out}")
 

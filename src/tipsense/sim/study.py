@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +22,42 @@ AMBIENT_COLOURS = {
     "daylight": (0.9, 0.95, 1.0),
     "led-warm": (1.0, 0.88, 0.72),
 }
+
+
+# The Look fields a caller may override for every take (``simulate_study(look=...)``), each with the
+# range the renderer makes sense of. Far outside the drawn ranges on purpose is allowed (that is the
+# knob's point: a room much brighter than any default study's 0..1.2); nonsense (negative light,
+# wear beyond worn out) is not.
+LOOK_OVERRIDE_RANGES = {
+    "wear": (0.0, 1.0),
+    "ambient": (0.0, math.inf),
+    "led_power": (0.0, math.inf),
+    "flicker": (0.0, 1.0),
+    "flicker_phase": (-math.inf, math.inf),
+    "mains_hz": (1.0, math.inf),
+    "exposure_s": (1e-5, 1 / FPS),
+    "noise": (0.0, math.inf),
+}
+
+
+def check_look_overrides(look: dict | None) -> dict[str, float]:
+    """The overrides as floats; a TipsenseError naming the key for an unknown key, a non-number or a value out of range."""
+    if look is None:
+        return {}
+    if not isinstance(look, dict):
+        raise TipsenseError(f"look overrides must be a dict of field -> number, not {type(look).__name__}")
+    checked = {}
+    for key, value in look.items():
+        if key not in LOOK_OVERRIDE_RANGES:
+            raise TipsenseError(f"look override {key!r}: unknown; one of {', '.join(LOOK_OVERRIDE_RANGES)}")
+        # bool is an int subclass, but True as a light level is a caller's mistake, not a number
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise TipsenseError(f"look override {key!r}: {value!r} is not a finite number")
+        lo, hi = LOOK_OVERRIDE_RANGES[key]
+        if not lo <= value <= hi:
+            raise TipsenseError(f"look override {key!r}: {value} is outside [{lo:g}, {hi:g}]")
+        checked[key] = float(value)
+    return checked
 
 
 def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
@@ -41,13 +79,19 @@ def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
 
 
 def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = True, seed: int = 0,
-                   size=(480, 360), progress: bool = True, conditions=("free",)) -> list[Path]:
+                   size=(480, 360), progress: bool = True, conditions=("free",),
+                   look: dict | None = None) -> list[Path]:
     """Write ``out/study.json`` and one raw session per trajectory (``out/s000`` ...); returns their paths.
 
     Take i is recorded under ``conditions[i % len(conditions)]`` (free, contact, payload, push), so
     every condition gets its share of takes and of builds. The CLI's default is the mix of all four;
     here it is free takes only, so callers that predate loads get the studies they expect.
+
+    ``look`` overrides fields of every take's ``Look`` (keys of ``LOOK_OVERRIDE_RANGES``, e.g.
+    ``{"ambient": 4.0}``), to record conditions unlike any default study. Everything else is drawn
+    exactly as without it, so the same seed gives the same motion, timing and noise.
     """
+    overrides = check_look_overrides(look)
     conditions = tuple(conditions)
     bad = [c for c in conditions if c not in CONDITIONS]
     if bad or not conditions:
@@ -71,8 +115,10 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
         b = i % n_builds
         k = i // n_builds
         wear = float(max_wear[b] * k / max(1, per_build[b] - 1) * 0.95 + rng.uniform(0, 0.05))
-        look = draw_look(rng, wear=wear, marker=marker)
-        plan = plan_session(name, seconds, wear, look, rng, conditions[i % len(conditions)], builds[b])
+        # The take's wear is one number: the camera's look and the tube's mechanics (plan.wear) agree.
+        wear = overrides.get("wear", wear)
+        take_look = replace(draw_look(rng, wear=wear, marker=marker), **overrides)
+        plan = plan_session(name, seconds, wear, take_look, rng, conditions[i % len(conditions)], builds[b])
         plans.append((plan, builds[b], rng))
         total_frames += 2 * int((plan.end_s - plan.cam_start_s) * FPS)
 
@@ -86,6 +132,7 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
             "created_by": "tipsense simulate",
             "seed": seed,
             "size": {"width": w, "height": h},
+            "look_overrides": overrides,
             "sessions": [{"name": p.name, "build": b.name, "marker": marker, "condition": p.scenario.condition}
                          for p, b, _ in plans],
         }
