@@ -250,8 +250,8 @@ def window_reference(run, luma):
     model, _ = load_model(run)
     x = torch.from_numpy(luma[None]).float() / 255.0
     with torch.no_grad():
-        pos, rot, _ = model(x, torch.tensor(SERVO[None], dtype=torch.float32), torch.from_numpy(VALID[None]))
-    return pos[0].numpy(), rot[0].numpy()
+        out = model(x, torch.tensor(SERVO[None], dtype=torch.float32), torch.from_numpy(VALID[None]))
+    return out.pos[0].numpy(), out.rot[0].numpy()
 
 
 def run_stream(est, frames_by_camera):

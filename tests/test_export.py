@@ -137,7 +137,8 @@ def test_tipnet_graph_is_one_static_step_with_explicit_state(tipnet_luma, tmp_pa
     ins, outs = _io(proto)
     assert list(ins) == ["frames", "servo_deg", "state_in", "valid"]  # the order TipNet.step takes them
     assert ins == {"frames": (u8, [1, 2, h, w]), "servo_deg": (f32, [1, 1]), "state_in": (f32, [1, 64]), "valid": (f32, [1])}
-    assert outs == {"position_mm": (f32, [1, 3]), "rotation": (f32, [1, 3, 3]), "state_out": (f32, [1, 64])}
+    assert outs == {"position_mm": (f32, [1, 3]), "rotation": (f32, [1, 3, 3]), "state_out": (f32, [1, 64]),
+                    "sigma_mm": (f32, [1, 3]), "sigma_deg": (f32, [1]), "novelty": (f32, [1])}
     assert not {n.op_type for n in proto.graph.node} & {"Loop", "If", "Scan", "NonZero", "GRU"}  # one step, no control flow
     props = {p.key: p.value for p in proto.metadata_props}
     assert props["tipsense.cameras"] == "cam0,cam1" and props["tipsense.input_format"] == "gray"
@@ -173,8 +174,9 @@ def test_tipnet_float_input_graph_gives_the_uint8_graphs_numbers(tipnet_luma, tm
 @pytest.mark.slow
 def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_take(tmp_path_factory, tiny_study, tmp_path):
     """Every frame of a whole take, in order, the state carried: ONNX Runtime within 1e-3 mm
-    (and 1e-4 in the quaternion) of PyTorch, and the estimator on decoded frames equal to what
-    evaluation computes from the dataset's cache."""
+    (and 1e-4 in the quaternion, 1e-3 in sigma and novelty) of PyTorch, and the estimator on
+    decoded frames equal to what evaluation computes from the dataset's cache: the same poses,
+    sigmas and validity flags (the flash flagged by the estimator's own checks)."""
     import av
     import pandas as pd
     import torch
@@ -183,7 +185,9 @@ def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_take(tmp_path_fa
 
     from tipsense.models import load_model
     from tipsense.sequences import open_sequences
-    from tipsense.train_seq import _servo, predict_take
+    from tipsense.train_seq import _servo
+    from tipsense.uncertainty import run_take
+    from tipsense.validity import Validity
 
     run = trained_tipnet(tmp_path_factory, tiny_study)
     onnx_file = export_onnx(run, tmp_path / "tipnet.onnx")
@@ -191,8 +195,8 @@ def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_take(tmp_path_fa
     take_id = "s001"
     seq = open_sequences(dataset, ("cam0", "cam1"))
     take = seq.takes[take_id]
-    model, _ = load_model(run)
-    want_pos, want_rot = predict_take(model, seq, take, torch.device("cpu"))
+    model, meta = load_model(run)
+    want = run_take(model, seq, take, torch.device("cpu"), Validity.from_meta(meta))
 
     table = pd.read_parquet(dataset / "frames.parquet")
     frame_of_row = dict(zip(table["cache_index"], zip(table["camera"], table["frame_index"])))
@@ -202,18 +206,24 @@ def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_take(tmp_path_fa
             decoded[cam] = list(c.decode(video=0))
     servo = _servo(take)
     got = {"torch": [], "onnxruntime": []}
+    reasons = {"torch": [], "onnxruntime": []}
     with TipEstimator.load(run, backend="torch") as pt, TipEstimator.load(onnx_file, threads=1) as rt:
         for k, rows in enumerate(take.luma_index):
             pair = tuple(decoded[cam][i] for cam, i in (frame_of_row[r] for r in rows))
             for est in (pt, rt):
-                e = est.estimate(pair, servo_deg=float(servo[k]), valid=bool(take.ok[k]))
-                got[est.backend].append(np.r_[e.xyz, e.quat])
+                e = est.estimate(pair, servo_deg=float(servo[k]), valid=bool(take.paired[k]), reason="unpaired")
+                got[est.backend].append(np.r_[e.xyz, e.quat, e.sigma_mm, e.sigma_deg, e.novelty])
+                reasons[est.backend].append(e.reason or "")
     pt_out, rt_out = np.array(got["torch"]), np.array(got["onnxruntime"])
     assert len(pt_out) == len(take.t) > 150 and (~take.ok).sum() > 5  # a whole take, its flash included
     np.testing.assert_allclose(rt_out[:, :3], pt_out[:, :3], atol=1e-3, rtol=0)
-    np.testing.assert_allclose(rt_out[:, 3:], pt_out[:, 3:], atol=1e-4, rtol=0)
-    np.testing.assert_allclose(pt_out[:, :3], want_pos, atol=1e-4, rtol=0)
-    angle = (Rotation.from_quat(pt_out[:, 3:]) * Rotation.from_matrix(want_rot).inv()).magnitude()
+    np.testing.assert_allclose(rt_out[:, 3:7], pt_out[:, 3:7], atol=1e-4, rtol=0)
+    np.testing.assert_allclose(rt_out[:, 7:], pt_out[:, 7:], atol=1e-3, rtol=1e-5)
+    assert reasons["torch"] == reasons["onnxruntime"] == want.reason.tolist()
+    assert "flash" in reasons["torch"]  # the sync flash, flagged by the estimator's own checks
+    np.testing.assert_allclose(pt_out[:, :3], want.pos, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(pt_out[:, 7:10], want.sigma_mm, rtol=1e-4, atol=1e-5)
+    angle = (Rotation.from_quat(pt_out[:, 3:7]) * Rotation.from_matrix(want.rot).inv()).magnitude()
     assert np.degrees(angle).max() < 0.01
     assert np.ptp(pt_out[:, 0]) > 5.0  # the model follows the bend, so the comparison means something
 

@@ -36,13 +36,17 @@ def test_window_forward_equals_frame_by_frame_steps():
     frames = torch.from_numpy(rng.integers(0, 255, (1, 6, 2, 30, 40), dtype=np.uint8))
     servo = torch.tensor([[0.0, 10, 20, 30, 40, 50]])
     with torch.no_grad():
-        pos_w, rot_w, h_w = net(frames.float() / 255.0, servo)
+        w = net(frames.float() / 255.0, servo)
         h = net.initial_state()
         for k in range(6):
-            pos, rot, h = net.step(frames[:, k], servo[:, k:k + 1], h, torch.ones(1))
-            torch.testing.assert_close(pos, pos_w[:, k], rtol=1e-5, atol=1e-4)
-            torch.testing.assert_close(rot, rot_w[:, k], rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(h, h_w)
+            pos, rot, h, sigma, sigma_deg, novelty = net.step(frames[:, k], servo[:, k:k + 1], h, torch.ones(1))
+            torch.testing.assert_close(pos, w.pos[:, k], rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(rot, w.rot[:, k], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(sigma, w.sigma_mm[:, k], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(sigma_deg, w.sigma_deg[:, k], rtol=1e-5, atol=1e-5)
+            torch.testing.assert_close(novelty, w.novelty[:, k], rtol=1e-5, atol=1e-5)
+            assert (sigma > 0).all() and (sigma_deg > 0).all()
+    torch.testing.assert_close(h, w.state)
 
 
 def test_invalid_frame_leaves_the_state_alone_and_the_past_matters():
@@ -51,12 +55,45 @@ def test_invalid_frame_leaves_the_state_alone_and_the_past_matters():
     x = torch.from_numpy(rng.random((1, 4, 2, 30, 40), dtype=np.float32))
     servo = torch.tensor([[5.0, 15, 25, 35]])
     with torch.no_grad():
-        _, _, h_all = net(x, servo, torch.tensor([[True, True, False, True]]))
-        _, _, h_skip = net(x[:, [0, 1, 3]], servo[:, [0, 1, 3]])
+        h_all = net(x, servo, torch.tensor([[True, True, False, True]])).state
+        h_skip = net(x[:, [0, 1, 3]], servo[:, [0, 1, 3]]).state
         torch.testing.assert_close(h_all, h_skip)  # the invalid frame was not fed as if valid
-        p_a, _, _ = net(x[:, 1:], servo[:, 1:])
-        p_b, _, _ = net(x, servo)
+        p_a = net(x[:, 1:], servo[:, 1:]).pos
+        p_b = net(x, servo).pos
     assert not torch.allclose(p_a[:, -1], p_b[:, -1])  # a GRU model remembers the earlier frame
+
+
+def test_an_invalid_frame_coasts_on_the_no_image_vector_whatever_its_pixels():
+    """A flash frame's pixels must not reach the estimate: only the held state and the servo do."""
+    net = _net()
+    rng = np.random.default_rng(2)
+    x = torch.from_numpy(rng.random((1, 3, 2, 30, 40), dtype=np.float32))
+    flashed = x.clone()
+    flashed[:, 2] = 1.0  # the last frame all white
+    valid = torch.tensor([[True, True, False]])
+    with torch.no_grad():
+        a, b = net(x, torch.tensor([[5.0, 6, 7]]), valid), net(flashed, torch.tensor([[5.0, 6, 7]]), valid)
+    torch.testing.assert_close(a.pos[:, 2], b.pos[:, 2])
+    torch.testing.assert_close(a.sigma_mm[:, 2], b.sigma_mm[:, 2])
+    assert a.used.tolist() == [[1.0, 1.0, 0.0]] and a.run.tolist() == [1.0]
+
+
+def test_a_long_run_of_unused_frames_resets_the_state_and_an_unfamiliar_frame_is_not_used():
+    net = _net()
+    rng = np.random.default_rng(3)
+    x = torch.from_numpy(rng.random((1, 6, 2, 30, 40), dtype=np.float32))
+    servo = torch.zeros(1, 6)
+    valid = torch.tensor([[True, False, False, False, False, False]])
+    with torch.no_grad():
+        held = net(x, servo, valid, coast_limit=10)
+        reset = net(x, servo, valid, coast_limit=3)
+        assert held.state.abs().sum() > 0
+        torch.testing.assert_close(held.state, net(x[:, :1], servo[:, :1]).state)
+        assert torch.equal(reset.state, torch.zeros_like(reset.state))  # 5 invalid frames > 3
+        # frames further from the training features than the limit update nothing either
+        net.novelty_limit.fill_(float(held.novelty.min()) - 1.0)
+        gated = net(x, servo)
+    assert gated.used.sum() == 0 and torch.equal(gated.state, torch.zeros_like(gated.state))
 
 
 def test_single_camera_no_servo_no_temporal_variants_run():
@@ -64,8 +101,8 @@ def test_single_camera_no_servo_no_temporal_variants_run():
         net = _net(**kw)
         cams = net.cameras
         with torch.no_grad():
-            pos, rot, h = net.step(torch.zeros(1, cams, 30, 40, dtype=torch.uint8),
-                                   torch.zeros(1, 1) if net.use_servo else None, net.initial_state(), torch.ones(1))
+            pos, rot, h, *_ = net.step(torch.zeros(1, cams, 30, 40, dtype=torch.uint8),
+                                       torch.zeros(1, 1) if net.use_servo else None, net.initial_state(), torch.ones(1))
         assert pos.shape == (1, 3) and rot.shape == (1, 3, 3) and torch.isfinite(pos).all(), kw
 
 

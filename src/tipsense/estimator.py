@@ -37,6 +37,7 @@ import numpy as np
 from .errors import InputError, TipsenseError
 from .postprocess import Chain, quaternion_from_matrix
 from .preprocess import check_frame, luma_small, normalize, resize_frame, to_unit_float
+from .validity import Validity, check_frames
 
 BACKENDS = ("torch", "onnxruntime")
 
@@ -60,8 +61,17 @@ class Estimate:
     qy: float | None = None
     qz: float | None = None
     qw: float | None = None
-    # False when the frame did not update a sequence model's state (caller's valid=False).
+    # False when this estimate must not be trusted (the frame did not update a sequence model's
+    # state; the estimate coasts on the held state and the servo angle); ``reason`` says why: one of
+    # tipsense.validity.REASONS (flash, saturated, dark, frozen, corrupt, unfamiliar, unpaired, caller).
     valid: bool = True
+    reason: str | None = None
+    # One standard deviation of x, y, z (mm) and of the orientation (deg), calibrated on the
+    # validation split and grown while coasting (TipNet; None for the seed's networks).
+    sigma_mm: tuple[float, float, float] | None = None
+    sigma_deg: float | None = None
+    coasting: int = 0  # invalid frames in a row up to and including this one
+    novelty: float | None = None  # the network's distance of this frame from its training frames
 
     @property
     def xyz(self) -> np.ndarray:
@@ -172,8 +182,9 @@ class _TorchStep:
         with torch.inference_mode():
             x = torch.from_numpy(frames).to(self.device)
             sv = None if servo is None else torch.tensor([[servo]], dtype=torch.float32, device=self.device)
-            pos, rot, h = self.model.step(x, sv, state, self._valid[valid])
-        return pos[0].cpu().numpy().astype(np.float64), rot[0].cpu().numpy(), h
+            pos, rot, h, sig, sig_r, nov = self.model.step(x, sv, state, self._valid[valid])
+        return (pos[0].cpu().numpy().astype(np.float64), rot[0].cpu().numpy(), h,
+                sig[0].cpu().numpy().astype(np.float64), float(sig_r[0]), float(nov[0]))
 
     def close(self) -> None:
         self.model = None
@@ -183,7 +194,7 @@ class _OrtStep:
     name = "onnxruntime"
 
     def __init__(self, model: bytes | str, io_: dict[str, Any], threads: int | None, device: str):
-        from .export import FRAMES_NAME, OUTPUT_NAME, ROTATION_NAME, SERVO_NAME, STATE_IN_NAME, STATE_OUT_NAME, VALID_NAME
+        from .export import FRAMES_NAME, SEQUENCE_OUTPUTS, SERVO_NAME, STATE_IN_NAME, VALID_NAME
 
         self.session = _ort_session(model, threads, device)
         inputs = self.session.get_inputs()
@@ -192,7 +203,12 @@ class _OrtStep:
             where = model if isinstance(model, str) else None
             raise InputError(where, f"graph inputs are {[i.name for i in inputs]}, its metadata says {expected}")
         self.names = (FRAMES_NAME, SERVO_NAME, STATE_IN_NAME, VALID_NAME)
-        self.outputs = [OUTPUT_NAME, ROTATION_NAME, STATE_OUT_NAME]
+        self.outputs = SEQUENCE_OUTPUTS
+        got = [o.name for o in self.session.get_outputs()]
+        if got != self.outputs:
+            where = model if isinstance(model, str) else None
+            raise InputError(where, f"graph outputs are {got}, expected {self.outputs} (exported by an older "
+                                    "tipsense? export the model folder again)")
         self.float_frames = inputs[0].type == "tensor(float)"  # exported with --float-input
         self.state_size = io_["state_size"]
         self._servo = np.zeros((1, 1), np.float32)
@@ -208,8 +224,8 @@ class _OrtStep:
         if servo is not None:
             self._servo[0, 0] = servo
             feed[s_name] = self._servo
-        pos, rot, h = self.session.run(self.outputs, feed)
-        return pos[0].astype(np.float64), rot[0], h
+        pos, rot, h, sig, sig_r, nov = self.session.run(self.outputs, feed)
+        return pos[0].astype(np.float64), rot[0], h, sig[0].astype(np.float64), float(sig_r[0]), float(nov[0])
 
     def close(self) -> None:
         self.session = None
@@ -239,7 +255,10 @@ class TipEstimator:
             self.uses_servo: bool = io_["servo"]
             self.has_orientation: bool = io_["orientation"]
             self._frames = np.zeros((1, len(self.cameras), self.input_size[1], self.input_size[0]), np.uint8)
+            self._previous: np.ndarray | None = None  # the last frames, for the frozen check
             self._state = backend.initial_state()
+            self._run = 0  # invalid frames in a row
+            self.validity = Validity.from_meta(meta)
         else:
             self.cameras, self.uses_servo, self.has_orientation = [self.camera], False, False
 
@@ -327,18 +346,23 @@ class TipEstimator:
                                    f"per estimate; got {len(got)} frame(s)")
         return got
 
-    def estimate(self, frames, t: float | None = None, *, servo_deg: float | None = None, valid: bool = True) -> Estimate:
+    def estimate(self, frames, t: float | None = None, *, servo_deg: float | None = None, valid: bool = True,
+                 reason: str | None = None) -> Estimate:
         """The tip pose for one moment: one decoded frame, or a tuple of one frame per camera
         (``self.cameras`` order), each an ``av.VideoFrame`` or a numpy uint8 RGB HxWx3 / grey HxW array.
 
         ``t`` (s) is the frames' capture time, used by temporal filters; wall-clock time if omitted.
         ``servo_deg``: the present servo angle, required by a model trained with it (ignored by
-        others). ``valid=False`` (sequence models): estimate from this frame but keep the state as it
-        was, for frames that must not count as the recent past (a flash, cameras not paired in time).
+        others). Sequence models check every frame (tipsense.validity) and flag the estimate invalid,
+        with a reason, where one fails; ``valid=False`` (with a ``reason``, e.g. ``unpaired``) flags it
+        from outside. A frame given as None (the decoder could not read it) is ``corrupt``. An
+        invalid frame does not update the state: the estimate coasts, its sigma growing; after a
+        long run of them the state is reset.
         """
         self._check_open()
         if self.is_sequence:
-            return self._estimate_step(self._frame_list(frames), t, servo_deg, bool(valid))
+            return self._estimate_step(self._frame_list(frames), t, servo_deg,
+                                       None if valid else (reason or "caller"))
         got = self._frame_list(frames) if isinstance(frames, (tuple, list)) and len(frames) and \
             isinstance(frames[0], (np.ndarray, av.VideoFrame)) else (frames,)
         t0 = time.perf_counter()
@@ -386,27 +410,47 @@ class TipEstimator:
             raise InputError(None, f"servo_deg must be finite, got {value}")
         return value
 
-    def _estimate_step(self, frames: tuple, t: float | None, servo_deg, valid: bool) -> Estimate:
+    def _estimate_step(self, frames: tuple, t: float | None, servo_deg, reason: str | None) -> Estimate:
         t0 = time.perf_counter()
         servo = self._servo_value(servo_deg)
+        got = 0
         for k, frame in enumerate(frames):
+            if frame is None:
+                reason = reason or "corrupt"  # the buffer keeps the last frame; the graph ignores it
+                continue
             self._luma_into(k, frame)
+            got += 1
+        if reason is None:
+            reason = check_frames(self._frames, self._previous, self.validity.checks)[0] or None
+        if got == len(frames):
+            self._previous = self._frames.copy()
         t1 = time.perf_counter()
-        xyz, rot, self._state = self._backend.step(self._frames, servo, self._state, valid)
+        xyz, rot, self._state, sigma, sigma_deg, novelty = self._backend.step(self._frames, servo, self._state,
+                                                                              reason is None)
         t2 = time.perf_counter()
+        if reason is None and novelty > self.validity.novelty_limit:
+            reason = "unfamiliar"  # the graph saw it too and kept the state
+        self._run = self._run + 1 if reason else 0
+        if self._run > self.validity.coasting.max_frames:
+            self._state = self._backend.initial_state()  # the held past is too old to mean anything
+        scale = float(self.validity.coasting.scale(self._run))
         q = quaternion_from_matrix(rot) if self.has_orientation else (None, None, None, None)
         if len(self.postprocess):
             xyz = np.asarray(self.postprocess(xyz, time.monotonic() if t is None else float(t)), dtype=np.float64)
         t3 = time.perf_counter()
         return Estimate(float(xyz[0]), float(xyz[1]), float(xyz[2]), latency_ms=(t3 - t0) * 1e3,
                         preprocess_ms=(t1 - t0) * 1e3, inference_ms=(t2 - t1) * 1e3,
-                        qx=q[0], qy=q[1], qz=q[2], qw=q[3], valid=valid)
+                        qx=q[0], qy=q[1], qz=q[2], qw=q[3], valid=reason is None, reason=reason,
+                        sigma_mm=tuple(float(v) * scale for v in sigma),
+                        sigma_deg=float(sigma_deg) * scale if self.has_orientation else None,
+                        coasting=self._run, novelty=float(novelty))
 
     def reset(self) -> None:
         """Forget the past: zero a sequence model's state and reset the post-processing filters."""
         self._check_open()
         if self.is_sequence:
             self._state = self._backend.initial_state()
+            self._previous, self._run = None, 0
         self.postprocess.reset()
 
     def estimate_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:

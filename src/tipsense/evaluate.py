@@ -91,13 +91,17 @@ def _check_fingerprint(meta: dict, path: Path, fingerprint: str | None) -> None:
 
 
 def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, device: str) -> pd.DataFrame:
-    """A temporal model's predictions: every take run from its first frame with the state carried
-    forward (as live), reported on the valid frames of the asked part. Adds the orientation
-    columns qx..qw (truth) and pqx..pqw (predicted) when the model estimates it."""
+    """A temporal model's predictions: every take run from its first frame as the live estimator
+    runs it (validity checks, coasting; ``tipsense.uncertainty.run_take``), reported on the labelled
+    frames of the asked part. Adds sigma columns sx, sy, sz (mm) and sigma_deg, ``flagged`` and
+    ``reason`` (why the estimator would not trust the frame, '' when it would), and the orientation
+    columns qx..qw (truth) and pqx..pqw (predicted) when the model estimates it. ``attrs["validity"]``
+    holds the flag counts over every frame of the part, labelled or not (the sync flash included)."""
     from scipy.spatial.transform import Rotation
 
     from . import sequences as S
-    from .train_seq import predict_take
+    from .uncertainty import run_take
+    from .validity import Validity
 
     seq = S.open_sequences(data, meta["input"].get("cameras", [meta["input"].get("camera", "cam0")]))
     if seq.luma_size != (meta["input"]["width"], meta["input"]["height"]):
@@ -112,20 +116,31 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
         split_obj = D.read_split(run / "split.json")
     dev = torch.device(device)
     model.to(dev)
-    parts = []
+    validity = Validity.from_meta(meta)
+    frame_reasons = pd.read_parquet(seq.path / "frames.parquet", columns=["trajectory", "camera", "frame_index",
+                                                                         "invalid_reason"])
+    parts, flags = [], []
     for tid in seq.trajectories:
         tk = seq.takes[tid]
-        sel = tk.ok & (S.part_mask(tk, split_obj, split) if split_obj is not None else True)
+        part = S.part_mask(tk, split_obj, split) if split_obj is not None else np.ones(len(tk.t), bool)
+        if not part.any():
+            continue
+        r = run_take(model, seq, tk, dev, validity)
+        sel = tk.ok & part
+        flags.append(_flag_table(tid, tk, r, part, frame_reasons, seq.cameras[0]))
         if not sel.any():
             continue
-        pos, rot = predict_take(model, seq, tk, dev)
         df = pd.DataFrame({"trajectory": tid, "camera": seq.cameras[0], "frame_index": tk.frame_index[sel],
                            "t": tk.t[sel], "x": tk.xyz[sel, 0], "y": tk.xyz[sel, 1], "z": tk.xyz[sel, 2]})
-        df[["px", "py", "pz"]] = pos[sel]
+        df[["px", "py", "pz"]] = r.pos[sel]
+        df[["sx", "sy", "sz"]] = r.sigma_mm[sel]
+        df["flagged"] = ~r.valid[sel]
+        df["reason"] = r.reason[sel].astype(str)
         for k, c in enumerate(S.QUAT):
             df[c] = tk.quat[sel, k].astype(np.float64)
-        if rot is not None:
-            df[[f"p{c}" for c in S.QUAT]] = Rotation.from_matrix(rot[sel]).as_quat()
+        if r.rot is not None:
+            df[[f"p{c}" for c in S.QUAT]] = Rotation.from_matrix(r.rot[sel]).as_quat()
+            df["sigma_deg"] = r.sigma_deg[sel]
         if tk.condition:
             df["condition"] = tk.condition
         parts.append(df)
@@ -135,7 +150,30 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
     if "condition" in out:
         out["condition"] = out["condition"].fillna("")
     out["bend_deg"] = bend_deg(out)
+    out.attrs["validity"] = flag_summary(pd.concat(flags, ignore_index=True))
     return out
+
+
+def _flag_table(tid: str, tk, r, part: np.ndarray, frame_reasons: pd.DataFrame, camera: str) -> pd.DataFrame:
+    """Every frame of the part of one take: what prepare said of its label, what the estimator flagged."""
+    prep = frame_reasons[(frame_reasons["trajectory"] == tid) & (frame_reasons["camera"] == camera)]
+    label = pd.Series(prep["invalid_reason"].to_numpy(str), index=prep["frame_index"].to_numpy())
+    return pd.DataFrame({"labelled": tk.ok[part], "prepare_reason": label.reindex(tk.frame_index[part]).fillna("").to_numpy(),
+                         "reason": r.reason[part].astype(str)})
+
+
+def flag_summary(flags: pd.DataFrame) -> dict:
+    """How many frames the estimator flagged, why, and how that lines up with prepare's labels:
+    ``flash_flagged`` is the share of sync-flash frames flagged, ``labelled_flagged`` the share of
+    frames with a valid label (a good image) that were."""
+    flagged = flags["reason"] != ""
+    flash = flags["prepare_reason"] == "flash"
+    labelled = flags["labelled"].to_numpy(bool)
+    share = lambda mask: float(flagged[mask].mean()) if mask.any() else None  # noqa: E731
+    return {"frames": int(len(flags)), "flagged": int(flagged.sum()),
+            "by_reason": {str(k): int(v) for k, v in flags.loc[flagged, "reason"].value_counts().sort_index().items()},
+            "flash_frames": int(flash.sum()), "flash_flagged": share(flash.to_numpy()),
+            "labelled_frames": int(labelled.sum()), "labelled_flagged": share(labelled)}
 
 
 def evaluate_run(run: str | Path, data: str | Path | None = None, *, split: str = "test",

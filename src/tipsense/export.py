@@ -9,8 +9,11 @@ Two graphs, both opset 13 with static shapes (batch 1), normalisation and target
   inputs), ``servo_deg`` [1, 1] float32 (only when the model was trained with the servo angle),
   ``state_in`` [1, S] float32 (zeros at a stream's start) and ``valid`` [1] float32 (1: update the
   state with this frame, 0: keep it, e.g. for a flash or an unpaired camera); outputs
-  ``position_mm`` [1, 3], ``rotation`` [1, 3, 3] (columns are the tip frame's axes in frame B) and
-  ``state_out`` [1, S], which the caller feeds back as the next frame's ``state_in``.
+  ``position_mm`` [1, 3], ``rotation`` [1, 3, 3] (columns are the tip frame's axes in frame B),
+  ``state_out`` [1, S], which the caller feeds back as the next frame's ``state_in``, ``sigma_mm``
+  [1, 3] and ``sigma_deg`` [1] (one standard deviation, calibrated) and ``novelty`` [1] (above the
+  metadata's ``validity.novelty_limit`` the frame is unfamiliar and did not update the state; the
+  caller's cheap checks, coasting growth and reset are in ``tipsense.validity``).
 
 Everything else a user needs — cameras, input size, resize method, units, servo, state size, the
 full model.json — is in the file's ``metadata_props``. Opset 13 is what TensorRT 8.2 (JetPack 4.6,
@@ -82,6 +85,8 @@ def metadata_props(meta: dict[str, Any]) -> dict[str, str]:
 # ------------------------------------------------------------------------------ TipNet's step graph
 FRAMES_NAME, SERVO_NAME, STATE_IN_NAME, VALID_NAME = "frames", "servo_deg", "state_in", "valid"
 ROTATION_NAME, STATE_OUT_NAME = "rotation", "state_out"
+SIGMA_NAME, SIGMA_DEG_NAME, NOVELTY_NAME = "sigma_mm", "sigma_deg", "novelty"
+SEQUENCE_OUTPUTS = [OUTPUT_NAME, ROTATION_NAME, STATE_OUT_NAME, SIGMA_NAME, SIGMA_DEG_NAME, NOVELTY_NAME]
 
 
 def is_sequence_meta(meta: dict[str, Any]) -> bool:
@@ -134,7 +139,11 @@ def sequence_metadata_props(meta: dict[str, Any], *, float_input: bool = False) 
         "tipsense.normalization": "folded into the graph (frames / 255 - mean) / std; servo (deg - mean) / std",
         "tipsense.output": f"{OUTPUT_NAME}: float32 [1, 3] x,y,z mm; {ROTATION_NAME}: float32 [1, 3, 3] rotation "
         f"matrix of the tip in frame B{'' if io_['orientation'] else ' (identity: trained without orientation)'}; "
-        f"{STATE_OUT_NAME}: float32 [1, {s}]",
+        f"{STATE_OUT_NAME}: float32 [1, {s}]; {SIGMA_NAME}: float32 [1, 3] one standard deviation of x, y, z, mm; "
+        f"{SIGMA_DEG_NAME}: float32 [1] one standard deviation of the orientation, deg; {NOVELTY_NAME}: float32 [1] "
+        "distance of the frame's image features from the training frames' (above validity.novelty_limit: "
+        "unfamiliar, and the graph did not update the state)",
+        "tipsense.validity": json.dumps(meta.get("validity") or {}),
         "tipsense.units": str(meta["targets"].get("units", "mm")),
         "tipsense.model_json": json.dumps(meta),
     }
@@ -202,8 +211,7 @@ def onnx_bytes(model: nn.Module, meta: dict[str, Any], *, float_input: bool = Fa
     ``float_input`` (TipNet only): frames as float32 0..255 instead of uint8, for TensorRT < 8.5."""
     if is_sequence_meta(meta):
         dummies = sequence_dummies(meta, float_input=float_input)
-        raw = _trace(SequenceStep(model).eval(), tuple(dummies.values()), list(dummies),
-                     [OUTPUT_NAME, ROTATION_NAME, STATE_OUT_NAME])
+        raw = _trace(SequenceStep(model).eval(), tuple(dummies.values()), list(dummies), SEQUENCE_OUTPUTS)
         return _finish(raw, sequence_metadata_props(meta, float_input=float_input))
     if float_input:
         raise TipsenseError(f"--float-input applies to TipNet; {meta['architecture']} graphs already take float32")

@@ -10,6 +10,38 @@ import numpy as np
 import pandas as pd
 
 AXES = ("x", "y", "z")
+SIGMAS = ("sx", "sy", "sz")
+Z68, Z95 = 1.0, 1.959964  # half-widths, in sigmas, of the 68 % and 95 % intervals
+
+
+def coverage(err: np.ndarray, sigma: np.ndarray) -> dict[str, float]:
+    """Share of (frame, axis) pairs whose |error| lies within 1 sigma ("68") and 1.96 sigma ("95")."""
+    z = np.abs(np.asarray(err, np.float64)) / np.maximum(np.asarray(sigma, np.float64), 1e-12)
+    z = z[np.isfinite(z)]
+    if z.size == 0:
+        return {"68": float("nan"), "95": float("nan")}
+    return {"68": float((z <= Z68).mean()), "95": float((z <= Z95).mean())}
+
+
+def uncertainty_metrics(pred: pd.DataFrame) -> dict[str, Any]:
+    """Coverage of the sigmas over all rows and over the rows the estimator did not flag, the mean
+    sigma, the errors of the unflagged rows, and the orientation's coverage (rotation-vector axes)."""
+    err = pred[[f"p{a}" for a in AXES]].to_numpy() - pred[list(AXES)].to_numpy()
+    sig = pred[list(SIGMAS)].to_numpy()
+    ok = ~pred["flagged"].to_numpy(bool) if "flagged" in pred else np.ones(len(pred), bool)
+    out: dict[str, Any] = {"coverage": coverage(err, sig), "coverage_unflagged": coverage(err[ok], sig[ok]),
+                           "mean_sigma_mm": {a: float(v) for a, v in zip(AXES, sig.mean(0))}}
+    out["unflagged"] = position_metrics(pred[list(AXES)].to_numpy()[ok], pred[[f"p{a}" for a in AXES]].to_numpy()[ok]) \
+        if ok.any() else None
+    if "sigma_deg" in pred and all(f"p{c}" in pred for c in QUAT):
+        from scipy.spatial.transform import Rotation
+
+        q, pq = pred[list(QUAT)].to_numpy(), pred[[f"p{c}" for c in QUAT]].to_numpy()
+        good = np.isfinite(q).all(1) & (np.linalg.norm(q, axis=1) > 0)
+        if good.any():
+            rv = np.degrees((Rotation.from_quat(pq[good]).inv() * Rotation.from_quat(q[good])).as_rotvec())
+            out["orientation_coverage"] = coverage(rv, np.repeat(pred["sigma_deg"].to_numpy()[good, None], 3, 1))
+    return out
 
 
 def position_metrics(true: np.ndarray, pred: np.ndarray) -> dict[str, Any]:
@@ -64,6 +96,12 @@ def prediction_metrics(pred: pd.DataFrame, *, split: str = "test") -> dict[str, 
     by_condition = condition_metrics(pred)
     if by_condition is not None:
         out["by_condition"] = by_condition
+    if all(c in pred for c in SIGMAS):
+        u = uncertainty_metrics(pred)
+        out["coverage"] = u.pop("coverage")
+        out["uncertainty"] = u
+    if pred.attrs.get("validity"):
+        out["validity"] = pred.attrs["validity"]
     return out
 
 

@@ -34,6 +34,7 @@ class Take:
     luma_index: np.ndarray  # (n, cameras) rows of cache/luma.npy
     cache_index: np.ndarray  # (n,) the primary camera's rows of the colour cache (the frame split's ids)
     ok: np.ndarray  # (n,) bool: label valid and every camera paired
+    paired: np.ndarray  # (n,) bool: every camera's frame within half a frame of the primary's
     xyz: np.ndarray  # (n, 3) mm (NaN where no label)
     quat: np.ndarray  # (n, 4) qx, qy, qz, qw (NaN where no label)
     servo: np.ndarray | None  # (n,) degrees, None when the dataset has no servo log
@@ -109,21 +110,23 @@ def open_sequences(path: str | Path, cameras: tuple[str, ...] | list[str] = ("ca
         t = prim["t"].to_numpy(np.float64)
         idx = [prim["cache_index"].to_numpy(np.int64)]
         ok = prim["valid"].to_numpy(bool).copy()
+        all_paired = np.ones(len(prim), bool)
         for c in cameras[1:]:
             other = by_cam[c]
             if len(other) < 2:
-                ok[:] = False
+                ok[:] = all_paired[:] = False
                 idx.append(idx[0])
                 continue
             j, paired = _pair(t, other["t"].to_numpy(np.float64), tolerance)
             idx.append(other["cache_index"].to_numpy(np.int64)[j])
+            all_paired &= paired
             ok &= paired & other["valid"].to_numpy(bool)[j]
         xyz = prim[["x", "y", "z"]].to_numpy(np.float32)
         quat = prim[list(QUAT)].to_numpy(np.float32) if all(q in prim for q in QUAT) else np.full((len(prim), 4), np.nan, np.float32)
         ok &= np.isfinite(xyz).all(1)
         servo = prim["servo_deg"].to_numpy(np.float32) if has_servo else None
         cond = str(prim["condition"].iloc[0]) if "condition" in prim and pd.notna(prim["condition"].iloc[0]) else ""
-        takes[str(tid)] = Take(id=str(tid), t=t, luma_index=np.stack(idx, 1), cache_index=idx[0], ok=ok, xyz=xyz,
+        takes[str(tid)] = Take(id=str(tid), t=t, luma_index=np.stack(idx, 1), cache_index=idx[0], ok=ok, paired=all_paired, xyz=xyz,
                                quat=quat, servo=servo, frame_index=prim["frame_index"].to_numpy(np.int64), condition=cond)
     if not takes:
         raise InputError(pq, f"camera {cameras[0]!r} has no frames")

@@ -26,6 +26,7 @@ from .errors import InputError, TipsenseError
 from .fsutil import write_text_atomic
 from .models import build_model
 from .preprocess import LUMA_NAME
+from .validity import COAST_FRAMES
 
 # Windows of 32 frames (1.1 s at 30 fps): long enough to see the servo's lag and the finger's
 # hysteresis; the first 8 frames of each only warm the state up and carry no loss, because a
@@ -38,6 +39,11 @@ ROTATION_WEIGHT = 1.0  # matrix-element MSE (~rad²) against standardised positi
 SERVO_GAIN_SD = 0.08
 SERVO_OFFSET_SD_DEG = 4.0
 _STATS_MAX_FRAMES = 4096
+# Coasting in training: in this share of windows a run of 1..COAST_FRAMES frames is marked invalid
+# (as a flash or a dropped frame would be live), so the model learns to estimate from its held state
+# and the servo angle, and its sigma learns how much worse that is.
+DROP_WINDOW_SHARE = 0.5
+NLL_WEIGHT = 1.0
 
 
 def _rotation_targets(quat: np.ndarray) -> np.ndarray:
@@ -131,17 +137,40 @@ class Batcher:
         return x, servo, valid, learn, xyz, rot
 
 
-def _loss(pos, rot, xyz, rot_t, learn, tstd):
-    """Standardised position MSE plus rotation-matrix MSE over the frames in ``learn``; also the
-    per-axis squared-error sums and the frame count (for the epoch's train MSE)."""
+def _gaussian_nll(err2: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood (up to a constant) of squared errors under N(0, sigma²)."""
+    return 0.5 * (err2 / sigma.pow(2) + 2 * sigma.log())
+
+
+def _loss(out, xyz, rot_t, learn, tstd):
+    """Standardised position MSE plus rotation-matrix MSE over the frames in ``learn``, plus the
+    Gaussian NLL of the same errors, detached, under the predicted sigmas (so the sigma head learns
+    how large the errors are without pulling the estimates); also the per-axis squared-error sums
+    and the frame count (for the epoch's train MSE)."""
     w = learn.float()
     n = w.sum().clamp_min(1.0)
-    err_pos = ((pos - xyz) / tstd).pow(2)  # (B, T, 3) standardised
+    err_pos = ((out.pos - xyz) / tstd).pow(2)  # (B, T, 3) standardised
     loss = (err_pos.sum(-1) * w).sum() / (n * 3)
-    if rot is not None:
-        err_rot = (rot[..., :2] - rot_t[..., :2]).pow(2).sum((-1, -2))  # the two predicted columns
-        loss = loss + ROTATION_WEIGHT * (err_rot * w).sum() / (n * 6)
+    nll = _gaussian_nll(err_pos.detach(), out.sigma_mm / tstd).sum(-1)
+    if out.rot is not None:
+        err_rot = (out.rot[..., :2] - rot_t[..., :2]).pow(2)  # the two predicted columns, (B, T, 3, 2)
+        loss = loss + ROTATION_WEIGHT * (err_rot.sum((-1, -2)) * w).sum() / (n * 6)
+        sigma_rad = torch.deg2rad(out.sigma_deg)[..., None, None]
+        nll = nll + _gaussian_nll(err_rot.detach(), sigma_rad).sum((-1, -2)) * 0.5  # 6 elements ~ 3 axes
+    loss = loss + NLL_WEIGHT * (nll * w).sum() / (n * 6)
     return loss, (err_pos * w.unsqueeze(-1)).sum((0, 1)).detach(), n.detach()
+
+
+def drop_runs(valid: torch.Tensor, rng: np.random.Generator, *, start: int, longest: int) -> torch.Tensor:
+    """``valid`` (B, T) with, in DROP_WINDOW_SHARE of the windows, one run of 1..``longest`` frames
+    from ``start`` on marked invalid."""
+    out = valid.clone()
+    b, t = valid.shape
+    for i in np.flatnonzero(rng.random(b) < DROP_WINDOW_SHARE):
+        length = int(rng.integers(1, longest + 1))
+        a = int(rng.integers(start, max(start + 1, t - 1)))
+        out[i, a:a + length] = False
+    return out
 
 
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
@@ -165,8 +194,9 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
             gain = torch.from_numpy(rng.normal(1.0, SERVO_GAIN_SD, (b, 1)).astype(np.float32))
             offset = torch.from_numpy(rng.normal(0.0, SERVO_OFFSET_SD_DEG, (b, 1)).astype(np.float32))
             servo = servo * gain.to(servo.device) + offset.to(servo.device)
-        pos, rot, _ = model(x, servo if model.use_servo else None, valid)
-        loss, sse_b, n_b = _loss(pos, rot, xyz, rot_t, learn, tstd)
+        valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
+        out = model(x, servo if model.use_servo else None, valid)
+        loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -191,10 +221,11 @@ def predict_take(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *
         x = torch.from_numpy(S.read_luma(seq, tk.luma_index[sl][None])).to(device).float().div_(255.0)
         sv = None if servo is None else torch.from_numpy(servo[sl][None]).to(device)
         valid = torch.from_numpy(tk.ok[sl][None]).to(device)
-        p, r, h = model(x, sv, valid, h)
-        pos.append(p[0].cpu().numpy())
-        if r is not None:
-            rot.append(r[0].cpu().numpy())
+        out = model(x, sv, valid, h)
+        h = out.state
+        pos.append(out.pos[0].cpu().numpy())
+        if out.rot is not None:
+            rot.append(out.rot[0].cpu().numpy())
     return np.concatenate(pos).astype(np.float64), (np.concatenate(rot).astype(np.float64) if rot else None)
 
 
@@ -314,6 +345,29 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             bar.update(ep_task, completed=epoch + 1,
                        description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
                                    f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")
+    calibration = finish(work, net, seq, takes, masks, device, seed=config["seed"])
     return {"run": str(out), "epochs_run": state["epoch"], "best_epoch": state["best_epoch"],
             "best_val_mse": state["best_val_mse"], "stopped_early": stopped_early,
-            "seconds": time.perf_counter() - t_all, "train_frames": counts["train"], "history": history}
+            "seconds": time.perf_counter() - t_all, "train_frames": counts["train"], "history": history,
+            "calibration": calibration}
+
+
+def finish(work: Path | None, net, seq: S.SequenceData, takes: list[S.Take], masks: dict, device, *, seed: int):
+    """The best epoch's weights, calibrated on the validation split (sigma temperatures, validity
+    thresholds, novelty; see tipsense.uncertainty), written back as the run's model."""
+    from safetensors.torch import load_file
+
+    from .train import _save_model_atomic
+    from .uncertainty import calibrate
+
+    if work is None:
+        return None
+    net.load_state_dict({k: v.to(device) for k, v in load_file(str(work / "model.safetensors")).items()})
+    validity, report = calibrate(net, seq, takes, masks, device, seed=seed)
+    meta = json.loads((work / "model.json").read_text())
+    meta.pop("schema", None)
+    meta["validity"] = validity.to_json()
+    meta["uncertainty"] = {"sigma": "one standard deviation per axis (mm) and of the orientation (deg), "
+                                    "calibrated on the validation split", **report}
+    _save_model_atomic(work, net, meta)
+    return report

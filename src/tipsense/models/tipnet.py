@@ -22,11 +22,25 @@ texture it has. So TipNet
   rotation (two matrix columns, Gram-Schmidt orthonormalised; continuous, unlike a quaternion),
   returned as a rotation matrix.
 
+- says how far to trust each estimate: the head also predicts a log standard deviation per
+  position axis and one for the orientation (trained with a Gaussian negative log-likelihood on
+  errors whose mean is detached, so the uncertainty never pulls the estimate), scaled by one
+  temperature per output fitted on the validation split (``sigma_scale`` buffers);
+- measures how familiar the cameras' image features are: the mean squared standardised distance
+  of each feature from the training frames' mean (``novelty``, about 1 for frames like the training data). A frame
+  further than ``novelty_limit`` (set on the validation split) is treated like an invalid one;
+- coasts through invalid frames: the image features of a frame marked invalid (or unfamiliar) are
+  replaced by a learned "no image" vector, so the estimate comes from the held state and the servo
+  angle (training drops runs of frames this way), and the state is not updated.
+
 All normalisation statistics are buffers of the module (saved in ``model.safetensors`` beside the
 weights), so training, evaluation, the ONNX graph and the live estimator share one definition.
 """
 
 from __future__ import annotations
+
+import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -40,6 +54,25 @@ def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
     b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-6)
     b3 = torch.cross(b1, b2, dim=-1)
     return torch.stack([b1, b2, b3], dim=-1)
+
+
+# log-sigma is clamped: exp(-7) of a standard deviation is far below any error a camera makes, and
+# exp(4) ~ 55 standard deviations is "no idea"; outside that the NLL only destabilises training.
+LOG_SIGMA_RANGE = (-7.0, 4.0)
+NO_LIMIT = 1e30  # novelty_limit before calibration: no frame is unfamiliar (finite, for ONNX)
+
+
+class TipNetOutput(NamedTuple):
+    """What TipNet says about each frame (leading dims (B, T) for windows, (1,) for one step)."""
+
+    pos: torch.Tensor  # (..., 3) mm
+    rot: torch.Tensor | None  # (..., 3, 3), None for a model without orientation
+    state: torch.Tensor  # (B, hidden) after the last frame
+    sigma_mm: torch.Tensor  # (..., 3) one standard deviation per axis, mm
+    sigma_deg: torch.Tensor  # (...,) one standard deviation of the orientation per axis, degrees
+    novelty: torch.Tensor  # (...,) standardised distance of the image features from the training frames'
+    used: torch.Tensor  # (...,) 1 where the frame updated the state (valid and familiar), else 0
+    run: torch.Tensor  # (B,) frames in a row not used, at the end (carry it into the next window)
 
 
 class SpatialSoftArgmax(nn.Module):
@@ -116,9 +149,13 @@ class TipNet(nn.Module):
             h, w = self.trunk(torch.zeros(1, 1, height // self.pool, width // self.pool)).shape[-2:]
         self.keypoints = SpatialSoftArgmax(c_in, keypoints, (h, w))
         per_camera = 2 * keypoints + c_in
-        self.embed = nn.Sequential(nn.Linear(self.cameras * per_camera + int(self.use_servo), hidden), nn.ReLU(inplace=True))
+        self.features = self.cameras * per_camera  # image features per frame, all cameras
+        # What a frame that must not be trusted contributes instead of its image features (learned).
+        self.no_image = nn.Parameter(torch.zeros(self.features))
+        self.embed = nn.Sequential(nn.Linear(self.features + int(self.use_servo), hidden), nn.ReLU(inplace=True))
         self.gru = nn.GRUCell(hidden, hidden) if temporal == "gru" else None
-        n_out = 3 + (6 if self.orientation else 0)
+        # position (3), 6D rotation (6), log-sigma of position (3) and of orientation (1)
+        n_out = 3 + 6 * self.orientation + 3 + 1
         self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, n_out))
         # Statistics of the training split (set by train before the first step; saved with the weights).
         self.register_buffer("image_mean", torch.zeros(()))
@@ -127,6 +164,13 @@ class TipNet(nn.Module):
         self.register_buffer("servo_std", torch.ones(()))
         self.register_buffer("target_mean", torch.zeros(3))
         self.register_buffer("target_std", torch.ones(3))
+        # Set after training by tipsense.uncertainty.calibrate (validation split); until then the raw
+        # head: sigma in target standard deviations, and no frame unfamiliar.
+        self.register_buffer("sigma_scale", torch.ones(3))  # mm per unit of exp(log-sigma), per axis
+        self.register_buffer("sigma_rot_scale", torch.tensor(math.degrees(1.0)))  # degrees per unit
+        self.register_buffer("novelty_mean", torch.zeros(self.features))
+        self.register_buffer("novelty_scale", torch.ones(self.features))
+        self.register_buffer("novelty_limit", torch.tensor(NO_LIMIT))
 
     # -------------------------------------------------------------------------------- parts
 
@@ -139,35 +183,58 @@ class TipNet(nn.Module):
             self.servo_std.fill_(float(servo_std))
             self.target_mean.copy_(torch.as_tensor(target_mean, dtype=torch.float32))
             self.target_std.copy_(torch.as_tensor(target_std, dtype=torch.float32))
+            self.sigma_scale.copy_(self.target_std)
 
-    def embed_frames(self, x01: torch.Tensor, servo_deg: torch.Tensor | None) -> torch.Tensor:
-        """(N, cameras, H, W) grey in [0, 1] (+ (N,) servo degrees) -> (N, hidden) embeddings."""
+    def image_features(self, x01: torch.Tensor) -> torch.Tensor:
+        """(N, cameras, H, W) grey in [0, 1] -> (N, features): keypoints + channel means per camera."""
         n = x01.shape[0]
         x = (x01.reshape(n * self.cameras, 1, *x01.shape[-2:]) - self.image_mean) / self.image_std
         if self.pool > 1:
             x = F.avg_pool2d(x, self.pool)
         feat = self.trunk(x)
         per_cam = torch.cat([self.keypoints(feat), feat.mean(dim=(2, 3))], dim=1)
-        z = per_cam.reshape(n, -1)
+        return per_cam.reshape(n, -1)
+
+    def novelty(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, features) -> (N,): mean squared standardised distance from the training features (~1
+        for frames like them)."""
+        return ((z - self.novelty_mean) * self.novelty_scale).pow(2).mean(dim=1)
+
+    def embed_frames(self, z: torch.Tensor, servo_deg: torch.Tensor | None, used: torch.Tensor) -> torch.Tensor:
+        """Image features (N, features) + servo (N,) -> (N, hidden); frames not ``used`` (0/1, (N,))
+        contribute the learned no-image vector instead of their features."""
+        u = used.reshape(-1, 1).to(z.dtype)
+        z = u * z + (1 - u) * self.no_image
         if self.use_servo:
             if servo_deg is None:
                 raise ValueError("this TipNet was trained with the servo angle; pass servo_deg")
-            z = torch.cat([z, ((servo_deg.reshape(n, 1) - self.servo_mean) / self.servo_std)], dim=1)
+            z = torch.cat([z, ((servo_deg.reshape(-1, 1) - self.servo_mean) / self.servo_std)], dim=1)
         return self.embed(z)
 
-    def update(self, e: torch.Tensor, h: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """One step of the recent-past state; an invalid frame keeps the previous state."""
+    def usable(self, novelty: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """1 where a frame is valid and no further from the training frames than the limit."""
+        return valid.reshape(-1).to(novelty.dtype) * (novelty <= self.novelty_limit).to(novelty.dtype)
+
+    def update(self, e: torch.Tensor, h: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
+        """One step of the recent-past state; a frame not used keeps the previous state."""
         if self.gru is None:
             return h
         h_new = self.gru(e, h)
-        v = valid.reshape(-1, 1).to(h.dtype)
+        v = used.reshape(-1, 1).to(h.dtype)
         return v * h_new + (1 - v) * h
 
-    def readout(self, e: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def readout(self, e: torch.Tensor, h: torch.Tensor):
+        """-> position (N, 3) mm, rotation (N, 3, 3) or None, sigma (N, 3) mm, sigma (N,) degrees."""
         out = self.head(torch.cat([e, h], dim=1))
         pos = out[:, :3] * self.target_std + self.target_mean
-        rot = rotation_from_6d(out[:, 3:9]) if self.orientation else None
-        return pos, rot
+        k = 3
+        rot = None
+        if self.orientation:
+            rot = rotation_from_6d(out[:, 3:9])
+            k = 9
+        lo, hi = LOG_SIGMA_RANGE
+        log_sigma = out[:, k:k + 4].clamp(lo, hi)
+        return pos, rot, log_sigma[:, :3].exp() * self.sigma_scale, log_sigma[:, 3].exp() * self.sigma_rot_scale
 
     # ------------------------------------------------------------------------------ forward
 
@@ -175,33 +242,47 @@ class TipNet(nn.Module):
         return torch.zeros(batch, self.hidden, device=device)
 
     def forward(self, x01: torch.Tensor, servo_deg: torch.Tensor | None = None, valid: torch.Tensor | None = None,
-                h0: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+                h0: torch.Tensor | None = None, *, coast_limit: int | None = None,
+                run0: torch.Tensor | None = None) -> TipNetOutput:
         """Windows of frames, run causally one step at a time, exactly as the live estimator does.
 
         x01: (B, T, cameras, H, W) grey in [0, 1]; servo_deg: (B, T); valid: (B, T) bool.
-        Returns position (B, T, 3) mm, rotation (B, T, 3, 3) or None, and the final state (B, hidden).
+        ``coast_limit``: after more than this many frames in a row that are not used, the state is
+        reset to zero (from the next frame on), as the live estimator does; ``run0`` is the count
+        carried in from the previous window of the same take. Returns a
+        :class:`TipNetOutput` with leading dims (B, T) and the final state (B, hidden).
         """
         b, t = x01.shape[:2]
-        e_all = self.embed_frames(x01.reshape(b * t, *x01.shape[2:]),
-                                  None if servo_deg is None else servo_deg.reshape(b * t)).reshape(b, t, -1)
+        z = self.image_features(x01.reshape(b * t, *x01.shape[2:]))
         valid = torch.ones(b, t, dtype=torch.bool, device=x01.device) if valid is None else valid
+        novelty = self.novelty(z)
+        used = self.usable(novelty, valid.reshape(-1))
+        e_all = self.embed_frames(z, None if servo_deg is None else servo_deg.reshape(b * t), used).reshape(b, t, -1)
+        used = used.reshape(b, t)
         h = self.initial_state(b, x01.device) if h0 is None else h0
-        pos, rot = [], []
+        run = torch.zeros(b, device=x01.device) if run0 is None else run0  # frames in a row not used
+        outs = []
         for k in range(t):
-            h = self.update(e_all[:, k], h, valid[:, k])
-            p, r = self.readout(e_all[:, k], h)
-            pos.append(p)
-            rot.append(r)
-        rot_out = torch.stack(rot, 1) if self.orientation else None
-        return torch.stack(pos, 1), rot_out, h
+            h = self.update(e_all[:, k], h, used[:, k])
+            outs.append(self.readout(e_all[:, k], h))
+            run = (run + 1) * (1 - used[:, k])
+            if coast_limit is not None:
+                h = h * (run <= coast_limit).to(h.dtype).reshape(-1, 1)
+        pos, rot, sig, sig_r = (torch.stack(part, 1) if part[0] is not None else None for part in zip(*outs))
+        return TipNetOutput(pos, rot, h, sig, sig_r, novelty.reshape(b, t), used, run)
 
     def step(self, frames_u8: torch.Tensor, servo_deg: torch.Tensor | None, h: torch.Tensor, valid: torch.Tensor):
-        """One live frame: (1, cameras, H, W) uint8 -> position (1, 3) mm, rotation (1, 3, 3), state.
+        """One live frame: (1, cameras, H, W) uint8 -> position (1, 3) mm, rotation (1, 3, 3), state,
+        sigma (1, 3) mm, sigma (1,) degrees, novelty (1,).
 
-        This is the graph ``tipsense export`` writes: uint8 in, millimetres out, state explicit."""
-        e = self.embed_frames(frames_u8.float() / 255.0, servo_deg)
-        h = self.update(e, h, valid)
-        pos, rot = self.readout(e, h)
+        This is the graph ``tipsense export`` writes: uint8 in, millimetres out, state explicit. The
+        caller resets the state after a long run of unused frames (see tipsense.validity)."""
+        z = self.image_features(frames_u8.float() / 255.0)
+        novelty = self.novelty(z)
+        used = self.usable(novelty, valid)
+        e = self.embed_frames(z, servo_deg, used)
+        h = self.update(e, h, used)
+        pos, rot, sig, sig_r = self.readout(e, h)
         if rot is None:
             rot = torch.eye(3, device=pos.device).expand(pos.shape[0], 3, 3)
-        return pos, rot, h
+        return pos, rot, h, sig, sig_r, novelty

@@ -1,0 +1,235 @@
+"""TipNet's trust in itself: the live-like run of a take, and the calibration after training.
+
+:func:`run_take` runs one take exactly as the live estimator runs a stream: the cheap checks of
+``tipsense.validity`` on every frame, the network with the state carried from the first frame to
+the last, unfamiliar frames gated inside the network, the state reset after a long run of invalid
+frames, and sigma grown while coasting. Evaluation and calibration both use it, so the figures
+they report are the live estimator's.
+
+:func:`calibrate` fits, after training, everything a model needs to say how far to trust it:
+
+1. the cheap checks' thresholds, from the training frames;
+2. the familiarity of image features: their mean and spread over training frames, and the
+   novelty limit as a high quantile of the validation frames' novelty;
+3. one temperature per position axis and one for the orientation sigma, chosen on the
+   validation split so that the 68 % and 95 % intervals hold as often as they say;
+4. how fast sigma grows while coasting, from validation takes with runs of frames dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+
+from . import sequences as S
+from .metrics import Z68, Z95, coverage
+from .validity import COAST_FRAMES, Coasting, Validity, check_take, fit_checks
+
+NOVELTY_QUANTILE = 0.998  # of validation frames; the limit is this quantile times NOVELTY_MARGIN
+NOVELTY_MARGIN = 1.5
+_MAX_FIT_FRAMES = 4096
+
+
+@dataclass
+class TakeRun:
+    """One take's live-like estimates, n frames."""
+
+    pos: np.ndarray  # (n, 3) mm
+    rot: np.ndarray | None  # (n, 3, 3)
+    sigma_mm: np.ndarray  # (n, 3), coasting growth included
+    sigma_deg: np.ndarray  # (n,)
+    novelty: np.ndarray  # (n,)
+    reason: np.ndarray  # (n,) object: '' where the estimate is valid
+    run: np.ndarray  # (n,) frames in a row invalid up to and including this one
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.reason == ""
+
+
+def take_reasons(seq: S.SequenceData, tk: S.Take, validity: Validity) -> np.ndarray:
+    """The cheap checks' reasons for every frame of a take, and ``unpaired`` for frames whose
+    cameras are further apart than half a frame."""
+    frames = S.read_luma(seq, tk.luma_index)  # (n, cameras, h, w)
+    reason = check_take(frames, validity.checks)
+    reason[(reason == "") & ~tk.paired] = "unpaired"
+    return reason
+
+
+@torch.no_grad()
+def run_take(model, seq: S.SequenceData, tk: S.Take, device, validity: Validity, *,
+             dropped: np.ndarray | None = None, chunk: int = 256) -> TakeRun:
+    """Every frame of one take, causally, as live. ``dropped`` (n,) bool marks extra frames as
+    invalid (reason ``caller``), as calibration does to measure coasting."""
+    from .train_seq import _servo
+
+    model.eval()
+    reason = take_reasons(seq, tk, validity)
+    if dropped is not None:
+        reason[(reason == "") & dropped] = "caller"
+    servo = _servo(tk) if (model.use_servo and tk.servo is not None) else None
+    h, run0 = model.initial_state(1, device), torch.zeros(1, device=device)
+    parts = []
+    for a in range(0, len(tk.t), chunk):
+        sl = slice(a, min(a + chunk, len(tk.t)))
+        x = torch.from_numpy(S.read_luma(seq, tk.luma_index[sl][None])).to(device).float().div_(255.0)
+        sv = None if servo is None else torch.from_numpy(servo[sl][None]).to(device)
+        valid = torch.from_numpy(reason[sl][None] == "").to(device)
+        out = model(x, sv, valid, h, coast_limit=validity.coasting.max_frames, run0=run0)
+        h, run0 = out.state, out.run
+        parts.append(out)
+    cat = lambda get: np.concatenate([get(o)[0].cpu().numpy() for o in parts]).astype(np.float64)  # noqa: E731
+    used = cat(lambda o: o.used) > 0.5
+    reason[(reason == "") & ~used] = "unfamiliar"
+    run = _runs(~used)
+    scale = validity.coasting.scale(run)
+    return TakeRun(pos=cat(lambda o: o.pos), rot=cat(lambda o: o.rot) if model.orientation else None,
+                   sigma_mm=cat(lambda o: o.sigma_mm) * scale[:, None], sigma_deg=cat(lambda o: o.sigma_deg) * scale,
+                   novelty=cat(lambda o: o.novelty), reason=reason, run=run)
+
+
+def _runs(invalid: np.ndarray) -> np.ndarray:
+    """For each frame, how many frames in a row up to and including it are invalid."""
+    out = np.zeros(len(invalid), np.int64)
+    n = 0
+    for i, bad in enumerate(invalid):
+        n = n + 1 if bad else 0
+        out[i] = n
+    return out
+
+
+def rotation_error_deg(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) predicted and true rotations -> (n, 3) error rotation vector, degrees."""
+    from scipy.spatial.transform import Rotation
+
+    return np.degrees(Rotation.from_matrix(np.einsum("nji,njk->nik", pred, truth)).as_rotvec())
+
+
+def _fit_scale(z: np.ndarray) -> float:
+    """The factor on sigma that brings the 68 % and 95 % coverage of |error| / sigma = ``z`` closest
+    to their nominal values (a log grid; least squares over the two)."""
+    z = z[np.isfinite(z)]
+    if z.size == 0:
+        return 1.0
+    grid = np.exp(np.linspace(np.log(0.05), np.log(50.0), 600))
+    zs = np.sort(z)
+    cov = lambda level: np.searchsorted(zs, level * grid, side="right") / zs.size  # noqa: E731
+    cost = (cov(Z68) - 0.6827) ** 2 + (cov(Z95) - 0.95) ** 2
+    return float(grid[int(np.argmin(cost))])
+
+
+def _sample(idx: np.ndarray, limit: int) -> np.ndarray:
+    idx = np.sort(idx)
+    return idx if len(idx) <= limit else idx[np.linspace(0, len(idx) - 1, limit).round().astype(int)]
+
+
+@torch.no_grad()
+def _features(model, seq: S.SequenceData, luma_index: np.ndarray, device, batch: int = 512) -> np.ndarray:
+    out = []
+    for a in range(0, len(luma_index), batch):
+        x = torch.from_numpy(S.read_luma(seq, luma_index[a:a + batch])).to(device).float().div_(255.0)
+        out.append(model.image_features(x).cpu().numpy())
+    return np.concatenate(out).astype(np.float64)
+
+
+def fit_novelty(model, seq, takes, masks, device, checks) -> None:
+    """Set the model's novelty mean and scale from training frames' image features."""
+    from .validity import check_frames
+
+    rows = np.concatenate([tk.luma_index[m & tk.ok] for tk, m in zip(takes, masks)])
+    rows = rows[_sample(np.arange(len(rows)), _MAX_FIT_FRAMES)]
+    frames = S.read_luma(seq, rows)
+    rows = rows[check_frames(frames, None, checks) == ""]
+    z = _features(model, seq, rows, device)
+    mean = z.mean(0)
+    # Per-feature standardisation, not full whitening: whitening blows up the directions in which
+    # the few training takes happen not to vary, and then flags every new take of the same rig
+    # (measured: 100 % of an unseen take flagged under full whitening, 0 % standardised, while a
+    # 13x brighter room still scores 7-9x the limit).
+    scale = 1.0 / (z.std(0) + 1e-3 * (z.std(0).mean() + 1e-6))
+    with torch.no_grad():
+        model.novelty_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
+        model.novelty_scale.copy_(torch.from_numpy(scale.astype(np.float32)))
+
+
+def _set_limit(model, limit: float) -> None:
+    with torch.no_grad():
+        model.novelty_limit.fill_(float(limit))
+
+
+def calibrate(model, seq: S.SequenceData, takes: list[S.Take], masks: dict[str, list[np.ndarray]], device, *,
+              seed: int = 0) -> tuple[Validity, dict]:
+    """Fit the validity checks, novelty and sigma temperatures (see the module docstring); sets the
+    model's buffers and returns the Validity for model.json and the calibration figures."""
+    rows = np.concatenate([tk.luma_index[m & tk.ok].reshape(-1) for tk, m in zip(takes, masks["train"])])
+    checks = fit_checks(S.read_luma(seq, _sample(rows, _MAX_FIT_FRAMES)))
+    fit_novelty(model, seq, takes, masks["train"], device, checks)
+    val = [(tk, m) for tk, m in zip(takes, masks["val"]) if (m & tk.ok).any()]
+    # 1. novelty limit from the validation frames the cheap checks pass
+    _set_limit(model, 1e30)
+    validity = Validity(checks=checks, coasting=Coasting(max_frames=COAST_FRAMES, growth=0.0))
+    runs = [run_take(model, seq, tk, device, validity) for tk, _ in val]
+    nov = np.concatenate([r.novelty[r.valid & m] for r, (tk, m) in zip(runs, val)])
+    limit = float(np.quantile(nov, NOVELTY_QUANTILE) * NOVELTY_MARGIN)
+    _set_limit(model, limit)
+    validity = replace(validity, novelty_limit=limit)
+    # 2. temperatures on valid-flagged, labelled validation frames
+    runs = [run_take(model, seq, tk, device, validity) for tk, _ in val]
+    sel = [r.valid & m & tk.ok for r, (tk, m) in zip(runs, val)]
+    z_pos = np.concatenate([np.abs(r.pos[s] - tk.xyz[s]) / r.sigma_mm[s] for r, s, (tk, _) in zip(runs, sel, val)])
+    # one temperature per axis: the axes' errors differ in kind (x bends, y barely moves)
+    t_pos = np.array([_fit_scale(z_pos[:, k]) for k in range(3)])
+    t_rot = 1.0
+    if model.orientation:
+        from .train_seq import _rotation_targets
+
+        z_rot = np.concatenate([np.abs(rotation_error_deg(r.rot[s], _rotation_targets(tk.quat[s]))) / r.sigma_deg[s][:, None]
+                                for r, s, (tk, _) in zip(runs, sel, val)])
+        t_rot = _fit_scale(z_rot.ravel())
+    with torch.no_grad():
+        model.sigma_scale.mul_(torch.from_numpy(t_pos.astype(np.float32)))
+        model.sigma_rot_scale.mul_(t_rot)
+    # 3. coasting growth: validation takes with runs of frames dropped
+    rng = np.random.default_rng([seed, 12])
+    z_coast, runs_coast = [], []
+    for tk, m in val:
+        dropped = _drop_plan(len(tk.t), rng)
+        r = run_take(model, seq, tk, device, validity, dropped=dropped)
+        s = (r.reason == "caller") & m & tk.ok
+        z_coast.append(np.abs(r.pos[s] - tk.xyz[s]) / r.sigma_mm[s])
+        runs_coast.append(np.repeat(r.run[s], 3))
+    z_coast, runs_coast = np.concatenate(z_coast).ravel(), np.concatenate(runs_coast)
+    growth = _fit_growth(z_coast, runs_coast)
+    validity = replace(validity, coasting=Coasting(max_frames=COAST_FRAMES, growth=growth))
+    report = {"position_temperature": t_pos.tolist(), "orientation_temperature": t_rot, "novelty_limit": limit,
+              "coasting_growth": growth, "validation_frames": int(sum(s.sum() for s in sel)),
+              "validation_coverage": coverage(z_pos, np.broadcast_to(t_pos, z_pos.shape))}
+    return validity, report
+
+
+def _drop_plan(n: int, rng: np.random.Generator, every: int = 45) -> np.ndarray:
+    """Runs of 1..COAST_FRAMES dropped frames, one starting about every ``every`` frames."""
+    dropped = np.zeros(n, bool)
+    a = int(rng.integers(0, every))
+    while a < n:
+        dropped[a:a + int(rng.integers(1, COAST_FRAMES + 1))] = True
+        a += every + int(rng.integers(0, every))
+    return dropped
+
+
+def _fit_growth(z: np.ndarray, run: np.ndarray) -> float:
+    """The growth g such that |error| / (sigma (1 + g run)) covers 95 % of coasted (frame, axis)
+    pairs best (68 % too, by least squares), on a grid."""
+    ok = np.isfinite(z)
+    z, run = z[ok], run[ok]
+    if z.size == 0:
+        return 0.1
+    best, best_cost = 0.0, np.inf
+    for g in np.linspace(0.0, 1.0, 201):
+        zz = z / (1 + g * np.minimum(run, COAST_FRAMES))
+        cost = ((zz <= Z68).mean() - 0.6827) ** 2 + ((zz <= Z95).mean() - 0.95) ** 2
+        if cost < best_cost:
+            best, best_cost = float(g), cost
+    return best

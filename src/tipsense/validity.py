@@ -1,0 +1,136 @@
+"""Which frames an estimate may rest on, and what happens through the ones it may not.
+
+Cheap checks run on the model's own small grey frames before the network, one reason per frame
+(the first that applies, in this order):
+
+- ``corrupt``: the decoder could not read the frame, or it is one flat value (a broken stream);
+- ``flash``: the whole frame far brighter than any training frame (the sync flash, a lamp);
+- ``saturated``: a larger share of clipped pixels (>= 250) than the training frames ever had;
+- ``dark``: far darker than any training frame (the LED off, the tube covered);
+- ``frozen``: bit for bit the camera's previous frame (a stalled driver repeats its buffer; a real
+  sensor's noise never does; the twin's codec repeats a frame about 1 in 7000).
+
+The model's own evidence comes after: ``unfamiliar`` is a frame whose image features lie further
+from the training frames' than ``novelty_limit`` (TipNet's novelty output; the limit is set on the
+validation split). Callers add ``unpaired`` (cameras further apart than half a frame) and
+``caller`` (the caller said valid=False).
+
+The thresholds are fitted on the training frames (:func:`fit_checks`) and stored in model.json
+under ``validity``; a model without them (trained before this existed) gets :data:`DEFAULT_CHECKS`.
+
+Coasting: an invalid frame does not update TipNet's state; the estimate comes from the held state
+and the servo angle, and its sigma grows with the run length (``sigma * (1 + growth * n)``, growth
+fitted on the validation split). After more than ``max_frames`` invalid frames in a row the state
+is reset: the recent past it holds is too old to mean anything.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+REASONS = ("corrupt", "flash", "saturated", "dark", "frozen", "unfamiliar", "unpaired", "caller")
+CLIPPED = 250  # a pixel at or above this is clipped by the sensor / tone curve
+COAST_FRAMES = 15  # 0.5 s at 30 fps: long enough for a flash's edge frames, short against a motion
+
+
+@dataclass(frozen=True)
+class FrameChecks:
+    """Thresholds of the cheap checks, on the model's grey input (0..255)."""
+
+    flash_mean: float = 200.0  # frame mean above this: flash
+    saturated_share: float = 0.05  # share of clipped pixels above this: saturated
+    dark_mean: float = 8.0  # frame mean below this: dark
+    flat_std: float = 0.5  # standard deviation below this (and not dark or flash): corrupt
+
+    def to_json(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+DEFAULT_CHECKS = FrameChecks()
+
+
+@dataclass(frozen=True)
+class Coasting:
+    max_frames: int = COAST_FRAMES
+    growth: float = 0.1  # sigma grows by this fraction of itself per frame of the run
+
+    def scale(self, run: np.ndarray | int) -> np.ndarray:
+        """Factor on the network's sigma for an estimate ``run`` frames into a run of invalid
+        frames (0: a valid frame, factor 1)."""
+        return 1.0 + self.growth * np.minimum(np.asarray(run, np.float64), self.max_frames)
+
+    def to_json(self) -> dict[str, float]:
+        return {"max_frames": int(self.max_frames), "growth": float(self.growth)}
+
+
+@dataclass(frozen=True)
+class Validity:
+    """Everything model.json's ``validity`` holds."""
+
+    checks: FrameChecks = field(default_factory=FrameChecks)
+    novelty_limit: float = float("inf")
+    coasting: Coasting = field(default_factory=Coasting)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"checks": self.checks.to_json(),
+                "novelty_limit": None if not np.isfinite(self.novelty_limit) else float(self.novelty_limit),
+                "coasting": self.coasting.to_json()}
+
+    @classmethod
+    def from_meta(cls, meta: dict[str, Any]) -> Validity:
+        v = meta.get("validity") or {}
+        limit = v.get("novelty_limit")
+        return cls(checks=FrameChecks(**(v.get("checks") or {})),
+                   novelty_limit=float("inf") if limit is None else float(limit),
+                   coasting=Coasting(**(v.get("coasting") or {})))
+
+
+def frame_statistics(frames: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame mean, standard deviation and clipped share of uint8 frames (..., H, W)."""
+    flat = frames.reshape(*frames.shape[:-2], -1)
+    f = flat.astype(np.float32)
+    return {"mean": f.mean(-1), "std": f.std(-1), "clipped": (flat >= CLIPPED).mean(-1)}
+
+
+def fit_checks(frames: np.ndarray) -> FrameChecks:
+    """Thresholds from training frames (N, H, W) uint8: each far outside what they ever showed, so a
+    good frame is practically never flagged; where the data says little, the defaults stand."""
+    st = frame_statistics(frames)
+    hi, lo = float(np.percentile(st["mean"], 99.9)), float(np.percentile(st["mean"], 0.1))
+    return FrameChecks(
+        flash_mean=hi + 0.5 * (255.0 - hi),  # half way from the brightest training frame to white
+        saturated_share=float(max(DEFAULT_CHECKS.saturated_share, 2.0 * np.percentile(st["clipped"], 99.9))),
+        dark_mean=0.4 * lo,
+        flat_std=float(min(DEFAULT_CHECKS.flat_std, 0.25 * np.percentile(st["std"], 0.1))),
+    )
+
+
+def check_frames(frames: np.ndarray, previous: np.ndarray | None, checks: FrameChecks) -> np.ndarray:
+    """Reasons for frames (N, cameras, H, W) uint8, '' where all checks pass. ``previous`` is each
+    frame's predecessor on the same cameras (N, cameras, H, W), or None for a stream's first."""
+    st = frame_statistics(frames)  # (N, cameras)
+    reason = np.full(frames.shape[0], "", dtype=object)
+    rules = [
+        ("frozen", None if previous is None else
+         (frames.reshape(*frames.shape[:2], -1) == previous.reshape(*previous.shape[:2], -1)).all(-1)),
+        ("dark", st["mean"] < checks.dark_mean),
+        ("saturated", st["clipped"] > checks.saturated_share),
+        ("flash", st["mean"] > checks.flash_mean),
+        ("corrupt", (st["std"] < checks.flat_std) & (st["mean"] >= checks.dark_mean) & (st["mean"] <= checks.flash_mean)),
+    ]
+    for name, bad in rules:  # last assignment wins: the list runs from least to most telling
+        if bad is not None:
+            reason[bad.any(axis=1)] = name
+    return reason
+
+
+def check_take(frames: np.ndarray, checks: FrameChecks) -> np.ndarray:
+    """:func:`check_frames` over a whole take (T, cameras, H, W) in time order."""
+    prev = np.concatenate([frames[:1], frames[:-1]])
+    reason = check_frames(frames, prev, checks)
+    if len(frames):  # the first frame has no predecessor
+        reason[0] = check_frames(frames[:1], None, checks)[0]
+    return reason
