@@ -51,12 +51,14 @@ def read_jsonl(text: str) -> list[dict]:
 
 def expected_poses(rig, servo_at):
     """The estimator run by hand: each cam0 frame with cam1's nearest (sequences._pair), the servo
-    angle at the frame's time, the state updated only where the pair is within half a frame."""
+    angle at the frame's time, the state updated only where the pair is within half a frame (an
+    unpaired frame gets no cam1 image and reason unpaired)."""
     (f0, t0), (f1, t1) = decoded(rig["cam0"]), decoded(rig["cam1"])
     j, paired = _pair(t0, t1, 0.5 / FPS)
     with TipEstimator.load(rig["run"]) as est:
-        poses = [np.r_[e.xyz, e.quat] for e in (est.estimate((f0[k], f1[j[k]]), t0[k], servo_deg=servo_at(t0[k]),
-                                                             valid=bool(paired[k])) for k in range(len(f0)))]
+        poses = [np.r_[e.xyz, e.quat] for e in (est.estimate((f0[k], f1[j[k]] if paired[k] else None), t0[k],
+                                                             servo_deg=servo_at(t0[k]), valid=bool(paired[k]),
+                                                             reason="unpaired") for k in range(len(f0)))]
     return np.array(poses), paired
 
 
@@ -75,9 +77,11 @@ def test_two_sources_and_a_servo_log_pair_by_time_like_training(rig, tmp_path):
     got = np.array([[x[k] for k in ("x", "y", "z", "qx", "qy", "qz", "qw")] for x in recs])
     np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
     assert [x["valid"] for x in recs] == paired.tolist()
-    assert all("cam1 frame" in x["reason"] and "more than half a frame" in x["reason"] for x in recs if not x["valid"])
+    assert all(x["reason"] == "unpaired" and "cam1 frame" in x["detail"] and "more than half a frame" in x["detail"]
+               for x in recs if not x["valid"])
     df = pd.read_csv(out)
-    assert list(df.columns) == ["t", "frame", "x", "y", "z", "qx", "qy", "qz", "qw", "valid", "latency_ms"]
+    assert list(df.columns) == ["t", "frame", "x", "y", "z", "qx", "qy", "qz", "qw", "valid", "reason",
+                                "sigma_x", "sigma_y", "sigma_z", "sigma_deg", "latency_ms"]
     np.testing.assert_allclose(df[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(), got, atol=1e-9)
 
 
@@ -179,14 +183,19 @@ def test_live_run_with_two_cameras_and_the_servo_log_tracks_the_truth(tmp_path_f
     truth = pd.read_csv(session / "truth" / "frames.csv")
     truth = truth[truth["camera"] == "cam0"].set_index("frame_index")
     assert list(recs["frame"]) == list(truth.index)  # one line per frame, in order
-    assert recs["valid"].mean() > 0.95  # the two cameras pair within half a frame
+    assert (recs["reason"] != "unpaired").mean() > 0.95  # the two cameras pair within half a frame
+    # The sync flash is flagged (the estimator's own checks), and little else is.
+    flash = json.loads((session / "truth" / "truth.json").read_text())["flash"]
+    in_flash = ((recs["t"] >= flash["on_host_s"]) & (recs["t"] + 0.02 <= flash["off_host_s"])).to_numpy()
+    print("flagged:", recs.loc[~recs["valid"], "reason"].value_counts().to_dict(), "of", len(recs), "frames;",
+          in_flash.sum(), "in the flash")
+    assert (~recs.loc[in_flash, "valid"]).mean() >= 0.95 and (recs.loc[in_flash, "reason"] == "flash").mean() >= 0.9
+    assert (~recs.loc[~in_flash, "valid"]).mean() < 0.05
     # Scored on the frames of the split's test part (training never saw their labels), from half a
-    # second after the sync flash: the live path cannot know the flash frames are no pose (evaluation
-    # masks them) and feeds them to the state, which then takes a moment to recover.
+    # second after the sync flash, the same frames as before the estimator flagged frames.
     table = pd.read_parquet(dataset / "frames.parquet")
     test_rows = table[table["cache_index"].isin(json.loads((run / "split.json").read_text())["test"])]
     test_frames = set(test_rows.loc[(test_rows["trajectory"] == take) & (test_rows["camera"] == "cam0"), "frame_index"])
-    flash = json.loads((session / "truth" / "truth.json").read_text())["flash"]
     keep = ((recs["t"] > flash["off_host_s"] + 0.5) & recs["frame"].isin(test_frames)).to_numpy()
     got = recs.loc[keep, ["x", "y", "z"]].to_numpy()
     want = truth.loc[recs.loc[keep, "frame"], ["x", "y", "z"]].to_numpy()

@@ -4,11 +4,18 @@ the ROS 2 covariance carry the same."""
 
 from __future__ import annotations
 
+import json
 import math
 
+import av
 import numpy as np
+import pandas as pd
+import pytest
+from deploy_helpers import FPS, encode_clip, luma_clip, make_tipnet_folder, moving_frames
+from typer.testing import CliRunner
 
-from tipsense.live import UNKNOWN_VARIANCE, pose_with_covariance
+from tipsense.cli import app
+from tipsense.live import UNKNOWN_VARIANCE, pose_with_covariance, run_live
 
 
 def _diagonal(cov):
@@ -36,3 +43,111 @@ def test_ros2_covariance_without_orientation_or_sigma_claims_nothing():
     np.testing.assert_allclose(_diagonal(pose["covariance"]), [1e-6] * 3 + [UNKNOWN_VARIANCE] * 3)
     no_sigma = pose_with_covariance({**rec, "sigma_mm": None})
     np.testing.assert_allclose(_diagonal(no_sigma["covariance"]), [UNKNOWN_VARIANCE] * 6)
+
+
+N = 30
+FLASH = (8, 9)  # both cameras see a flood light: the frames are white
+DAMAGED = (20, 21)  # cam0's packets of these frames are broken: the decoder cannot read them
+
+
+def _frames(seed: int) -> np.ndarray:
+    frames = moving_frames(N, seed=seed)
+    frames[list(FLASH)] = 255
+    return frames
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    """Two cameras (cam1 2 ms after cam0) with a flash, a copy of cam0 damaged mid-stream, a servo
+    log, and random-weight TipNet folders with and without orientation."""
+    d = tmp_path_factory.mktemp("validity")
+    cam0 = encode_clip(d / "cam0.mp4", _frames(0))
+    cam1 = encode_clip(d / "cam1.mp4", _frames(1), times=0.502 + np.arange(N) / FPS)
+    damaged = _break_packets(cam0, d / "damaged.mp4", DAMAGED)
+    servo = d / "servo.csv"
+    servo.write_text("t,goal_deg,present_deg\n" + "".join(f"{a:.2f},0,{30 + 20 * np.sin(3 * a):.3f}\n"
+                                                          for a in np.arange(0.3, 1.8, 0.01)))
+    luma = np.concatenate([luma_clip(cam0), luma_clip(cam1)])
+    return {"cam0": cam0, "cam1": cam1, "damaged": damaged, "servo": servo, "dir": d,
+            "run": make_tipnet_folder(d / "run", luma),
+            "run_position": make_tipnet_folder(d / "run_position", luma, orientation=False)}
+
+
+def _break_packets(clip, out, frames):
+    """A copy of ``clip`` whose packets of ``frames`` have an impossible NAL length (the decoder
+    refuses them, as it refuses a packet damaged in storage or transit)."""
+    with av.open(str(clip)) as c:
+        pos = [p.pos for p in c.demux(video=0) if p.size]
+    data = bytearray(clip.read_bytes())
+    for k in frames:
+        data[pos[k] : pos[k] + 4] = b"\xff\xff\xff\xff"
+    out.write_bytes(bytes(data))
+    return out
+
+
+def _run(rig, out, *, cam0="cam0", model="run"):
+    return run_live(rig[model], [str(rig[cam0]), str(rig["cam1"])], servo=str(rig["servo"]), fast=True, out=str(out))
+
+
+def _jsonl(path):
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_json_lines_carry_valid_reason_and_sigma_and_flag_the_flash(rig, tmp_path):
+    stats = _run(rig, tmp_path / "poses.jsonl")
+    recs = _jsonl(tmp_path / "poses.jsonl")
+    assert [r["frame"] for r in recs] == list(range(N))
+    for r in recs:
+        assert {"valid", "reason", "sigma_mm", "sigma_deg"} <= set(r) and "detail" not in r
+        assert len(r["sigma_mm"]) == 3 and all(s > 0 for s in r["sigma_mm"]) and r["sigma_deg"] > 0
+        assert (r["reason"] is None) == r["valid"]
+    assert [r["frame"] for r in recs if not r["valid"]] == list(FLASH)
+    assert all(recs[k]["reason"] == "flash" for k in FLASH)
+    # through the flash the estimate coasts on the past, and says so with a growing sigma
+    before, first, second = (recs[k]["sigma_mm"][0] for k in (FLASH[0] - 1, *FLASH))
+    assert before < first < second
+    assert stats["invalid"] == len(FLASH) and stats["by_reason"] == {"flash": len(FLASH)}
+
+
+def test_undecodable_frames_mid_stream_come_out_flagged_corrupt(rig, tmp_path):
+    stats = _run(rig, tmp_path / "poses.jsonl", cam0="damaged")
+    recs = _jsonl(tmp_path / "poses.jsonl")
+    # one record per frame of the stream, the unreadable ones at their own time (their packets')
+    assert [r["frame"] for r in recs] == list(range(N))
+    np.testing.assert_allclose([r["t"] for r in recs], 0.5 + np.arange(N) / FPS, atol=1e-4)
+    assert [r["frame"] for r in recs if r["reason"] == "corrupt"] == list(DAMAGED)
+    assert all(not recs[k]["valid"] and all(s > 0 for s in recs[k]["sigma_mm"]) for k in DAMAGED)
+    assert stats["corrupt"] == len(DAMAGED) and stats["captured"] == N - len(DAMAGED)
+    assert stats["by_reason"] == {"corrupt": len(DAMAGED), "flash": len(FLASH)}
+    assert stats["invalid"] == sum(not r["valid"] for r in recs) == len(DAMAGED) + len(FLASH)
+
+
+def test_csv_columns_in_order_with_and_without_orientation(rig, tmp_path):
+    _run(rig, tmp_path / "poses.csv")
+    df = pd.read_csv(tmp_path / "poses.csv", keep_default_na=False)
+    assert list(df.columns) == ["t", "frame", "x", "y", "z", "qx", "qy", "qz", "qw", "valid", "reason",
+                                "sigma_x", "sigma_y", "sigma_z", "sigma_deg", "latency_ms"]
+    flagged = df["frame"].isin(FLASH)
+    assert (df.loc[flagged, "reason"] == "flash").all() and (df.loc[~flagged, "reason"] == "").all()
+    assert df["valid"].astype(str).tolist() == [str(not f) for f in flagged]
+    assert (df[["sigma_x", "sigma_y", "sigma_z", "sigma_deg"]].astype(float) > 0).all().all()
+    jsonl = tmp_path / "poses.jsonl"
+    _run(rig, jsonl)
+    np.testing.assert_allclose(df[["sigma_x", "sigma_y", "sigma_z"]].astype(float), [r["sigma_mm"] for r in _jsonl(jsonl)],
+                               rtol=1e-6)
+
+    _run(rig, tmp_path / "position.csv", model="run_position")
+    assert pd.read_csv(tmp_path / "position.csv").columns.tolist() == [
+        "t", "frame", "x", "y", "z", "valid", "reason", "sigma_x", "sigma_y", "sigma_z", "latency_ms"]
+    _run(rig, tmp_path / "position.jsonl", model="run_position")
+    assert all(r["sigma_deg"] is None and "qw" not in r for r in _jsonl(tmp_path / "position.jsonl"))
+
+
+def test_cli_run_reports_invalid_frames_by_reason_on_stderr(rig):
+    r = CliRunner().invoke(app, ["run", "--model", str(rig["run"]), "--source", str(rig["damaged"]), "--source",
+                                 str(rig["cam1"]), "--servo", str(rig["servo"]), "--fast"])
+    assert r.exit_code == 0, r.output
+    stats = json.loads(r.stderr.strip().splitlines()[-1])["stats"]
+    assert stats["by_reason"] == {"corrupt": len(DAMAGED), "flash": len(FLASH)} and stats["corrupt"] == len(DAMAGED)
+    recs = [json.loads(line) for line in r.stdout.splitlines() if line.strip()]
+    assert stats["invalid"] == sum(not x["valid"] for x in recs)

@@ -5,7 +5,10 @@ datagrams or a ROS 2 topic.
 A two-camera model (TipNet) takes one source per camera: the first drives the stream, and each of
 its frames is paired with the other camera's frame nearest in time (within half a frame, as
 ``tipsense.sequences`` pairs them for training; further apart, the estimate is made but marked
-invalid and does not update the model's state). A model trained with the servo angle reads it from
+invalid, reason ``unpaired``, and does not update the model's state). A sequence model's records
+carry ``valid``, a ``reason`` when not valid (flash, saturated, dark, frozen, corrupt, unfamiliar,
+unpaired) and the estimate's sigma; frames the decoder could not read reach it as None and come
+out as records with reason ``corrupt`` (single-frame models skip them). A model trained with the servo angle reads it from
 a servo log (``present_deg`` interpolated at the frame's time) or from UDP datagrams the controller
 sends (see docs/formats.md, "Servo angles over UDP").
 
@@ -89,8 +92,8 @@ class _AvSource:
             try:
                 decoded = packet.decode()
             except av.FFmpegError:
-                # A damaged packet: skip it, the stream goes on at the next one.
-                yield Frame(index, float("nan"), None, time.perf_counter())
+                # A damaged packet: no image, the stream goes on at the next one.
+                yield Frame(index, self._packet_time(packet, index), None, time.perf_counter())
                 index += 1
                 continue
             for f in decoded:
@@ -102,6 +105,17 @@ class _AvSource:
                     t = float(f.time)
                 yield Frame(index, t, f if self.raw else f.to_ndarray(format="rgb24"), time.perf_counter())
                 index += 1
+
+    def _packet_time(self, packet, index: int) -> float:
+        """The capture time of a frame that did not decode: its packet's pts where it carries one
+        (NaN otherwise), so its record still sits at the right moment."""
+        if self.times is not None:
+            return float(self.times[index]) if index < len(self.times) else float("nan")
+        if self.live:
+            return time.time()
+        if packet.pts is None or packet.time_base is None:
+            return float("nan")
+        return float(packet.pts * packet.time_base)
 
     def close(self) -> None:
         if self.container is not None:
@@ -273,7 +287,7 @@ class _FileSink:
 
     def write(self, rec: dict) -> None:
         if self.csv:
-            self._f.write(",".join(repr(rec[k]) if isinstance(rec[k], float) else str(rec[k]) for k in self.fields) + "\n")
+            self._f.write(",".join(_csv_cells(rec, self.fields)) + "\n")
         else:
             self._f.write(json.dumps(rec) + "\n")
 
@@ -286,6 +300,21 @@ class _FileSink:
                 self._cm.__exit__(TipsenseError, TipsenseError("run failed"), None)
             except TipsenseError:
                 pass
+
+
+_SIGMA_COLUMNS = {"sigma_x": 0, "sigma_y": 1, "sigma_z": 2}  # CSV columns of a record's sigma_mm
+
+
+def _csv_cells(rec: dict, fields: tuple[str, ...]) -> Iterator[str]:
+    """A record's CSV row: floats in full precision, None (a valid record's reason, a model without
+    sigma) as an empty cell, ``sigma_mm`` spread over sigma_x, sigma_y, sigma_z."""
+    for key in fields:
+        if key in _SIGMA_COLUMNS:
+            sigma = rec.get("sigma_mm")
+            value = None if sigma is None else sigma[_SIGMA_COLUMNS[key]]
+        else:
+            value = rec.get(key)
+        yield "" if value is None else repr(value) if isinstance(value, float) else str(value)
 
 
 def parse_udp(url: str) -> tuple[str, int]:
@@ -586,10 +615,12 @@ def open_servo(spec: str):
 
 
 def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fast: bool, reopen_s: float,
-             pace: dict | None = None) -> None:
+             pace: dict | None = None, keep_corrupt: bool = False) -> None:
     """Capture thread: read frames into ``slot``; pace files at their own rate unless ``fast``.
     ``pace`` is shared by the sources of one run: the first frame of any of them sets the origin,
-    so files of several cameras play in step on their common (host) clock.
+    so files of several cameras play in step on their common (host) clock. Frames the decoder could
+    not read are counted in ``state["corrupt"]`` and skipped, or with ``keep_corrupt`` handed on
+    (image None) so that the estimator reports them.
 
     A live source that stops delivering (stream ended, device unplugged, pipeline died) is
     reopened every half second; the run gives up when no frame has come for ``reopen_s``.
@@ -606,10 +637,12 @@ def _capture(source, slot: LatestSlot, stop: threading.Event, state: dict, *, fa
                         return
                     if fr.image is None:
                         state["corrupt"] += 1
-                        continue
-                    state["captured"] += 1
-                    lost_since = None
-                    if not source.live and not fast:
+                        if not keep_corrupt:
+                            continue
+                    else:
+                        state["captured"] += 1
+                        lost_since = None
+                    if not source.live and not fast and math.isfinite(fr.t):  # a timeless frame cannot be paced
                         if start_wall is None:
                             start_wall, start_t = (pace if pace is not None else {}).setdefault(
                                 "origin", (time.perf_counter(), fr.t))
@@ -705,35 +738,45 @@ def _fields(est) -> tuple[str, ...]:
     if not est.is_sequence:
         return FIELDS
     quat = ("qx", "qy", "qz", "qw") if est.has_orientation else ()
-    return ("t", "frame", "x", "y", "z", *quat, "valid", "latency_ms")
+    sigma_deg = ("sigma_deg",) if est.has_orientation else ()
+    return ("t", "frame", "x", "y", "z", *quat, "valid", "reason", *_SIGMA_COLUMNS, *sigma_deg, "latency_ms")
 
 
-def _record(est, fr: Frame, e, reason: str | None) -> dict:
+def _record(est, fr: Frame, e, detail: str | None) -> dict:
+    """One output record; ``detail`` explains an unpaired frame (which camera, how far away)."""
     rec = {"t": fr.t, "frame": fr.index, "x": e.x, "y": e.y, "z": e.z}
     if est.is_sequence:
         if est.has_orientation:
             rec.update(qx=e.qx, qy=e.qy, qz=e.qz, qw=e.qw)
         rec["valid"] = e.valid
-        if reason:
-            rec["reason"] = reason
+        rec["reason"] = e.reason
+        rec["sigma_mm"] = None if e.sigma_mm is None else [float(v) for v in e.sigma_mm]
+        rec["sigma_deg"] = e.sigma_deg if est.has_orientation else None
+        if detail:
+            rec["detail"] = detail
     rec["latency_ms"] = (time.perf_counter() - fr.captured) * 1e3
     return rec
 
 
 def _partner_frames(fr: Frame, cameras: list[str], partners: list[PartnerBuffer], *, tolerance: float,
                     wait_s: float) -> tuple[list | None, str | None]:
-    """The primary frame's image and, per other camera, its nearest frame's; a reason when one is
-    further than ``tolerance`` in time. None when a camera has delivered no frame yet."""
-    images, reason = [fr.image], None
+    """The primary frame's image and, per other camera, its nearest frame's (None where that is
+    further than ``tolerance`` in time, with a detail: which frame, how far). None for the whole
+    list when a camera has delivered no frame yet."""
+    images, detail = [fr.image], None
     for cam, buf in zip(cameras, partners):
         other = buf.nearest(fr.t, wait_s=wait_s)
         if other is None:
             return None, None
-        images.append(other.image)
         dt = abs(other.t - fr.t)
-        if not dt <= tolerance:  # NaN times pair with nothing
-            reason = f"{cam} frame {other.index} is {dt * 1e3:.0f} ms away (more than half a frame)"
-    return images, reason
+        if dt <= tolerance:
+            images.append(other.image)
+        else:  # NaN times pair with nothing
+            # No image for this moment: the estimator coasts. Handing it the nearest frame instead
+            # would make that frame, paired again with the next primary frame, look "frozen".
+            images.append(None)
+            detail = f"{cam} frame {other.index} is {dt * 1e3:.0f} ms away (more than half a frame)"
+    return images, detail
 
 
 def run_live(
@@ -756,8 +799,10 @@ def run_live(
     opened source object, or a list of them, one per camera of the model (its ``cameras`` order);
     ``servo`` a servo log file or ``udp://HOST:PORT`` (see :class:`UdpServo`), or an opened servo
     input (``at(t) -> degrees | None``, ``close()``), closed with the run. Returns run
-    statistics: frames (estimated), dropped (overwritten before estimation), corrupt (unreadable
-    frames skipped), reopened, interrupted (Ctrl-C), seconds, fps; with several cameras also
+    statistics: frames (records written), dropped (overwritten before estimation), corrupt
+    (unreadable frames: skipped by a single-frame model, records with reason corrupt from a
+    sequence model), invalid (records with valid false) and by_reason ({reason: records}),
+    reopened, interrupted (Ctrl-C), seconds, fps; with several cameras also
     unpaired (estimates marked invalid: no partner frame within half a frame) and no_partner
     (frames skipped before the other camera's first frame); with a servo input no_servo (frames
     skipped before the first UDP angle)."""
@@ -803,9 +848,12 @@ def run_live(
     pace: dict = {}
     states = [{"captured": 0, "corrupt": 0, "reopened": 0, "error": None} for _ in srcs]
     threads_ = [
+        # Only the primary camera hands on unreadable frames: each of its frames is one record, while
+        # a partner's lost frame just leaves the nearest other one to pair with.
         threading.Thread(target=_capture, args=(src, buf, stop, st), daemon=True,
-                         kwargs={"fast": fast, "reopen_s": reopen_s, "pace": pace})
-        for src, buf, st in zip(srcs, [slot, *partners], states)
+                         kwargs={"fast": fast, "reopen_s": reopen_s, "pace": pace,
+                                 "keep_corrupt": k == 0 and est.is_sequence})
+        for k, (src, buf, st) in enumerate(zip(srcs, [slot, *partners], states))
     ]
     period = 1.0 / (primary.fps or 30.0)
     tolerance = 0.5 * period
@@ -813,6 +861,8 @@ def run_live(
     # partner arrives within about a frame or not at all.
     wait_s = math.inf if (fast and not any(src.live for src in srcs)) else 2 * period
     frames, bad_frames, unpaired, no_partner, no_servo, interrupted, ok = 0, 0, 0, 0, 0, False, False
+    by_reason: collections.Counter = collections.Counter()
+    last_t: float | None = None
     requested: dict = {}
     t_start = time.perf_counter()
     for th in threads_:
@@ -823,7 +873,13 @@ def run_live(
                 fr = slot.get()
                 if fr is None or requested:
                     break
-                images, reason = _partner_frames(fr, est.cameras[1:], partners, tolerance=tolerance, wait_s=wait_s)
+                if not math.isfinite(fr.t):
+                    # An unreadable frame without a time: one frame period after the last one.
+                    if last_t is None:
+                        continue  # (counted as corrupt; nothing to place it after)
+                    fr.t = last_t + period
+                last_t = fr.t
+                images, detail = _partner_frames(fr, est.cameras[1:], partners, tolerance=tolerance, wait_s=wait_s)
                 if images is None:
                     no_partner += 1
                     continue
@@ -833,12 +889,14 @@ def run_live(
                     continue
                 try:
                     e = est.estimate(tuple(images) if est.is_sequence else images[0], fr.t, servo_deg=servo_deg,
-                                     valid=reason is None)
+                                     valid=detail is None, reason=None if detail is None else "unpaired")
                 except InputError:
                     bad_frames += 1  # a frame of the wrong shape from a misbehaving source
                     continue
-                unpaired += reason is not None
-                rec = _record(est, fr, e, reason)
+                unpaired += detail is not None
+                if not e.valid:
+                    by_reason[e.reason] += 1
+                rec = _record(est, fr, e, detail)
                 for s in sinks:
                     s.write(rec)
                 frames += 1
@@ -872,6 +930,8 @@ def run_live(
         "captured": states[0]["captured"],
         "dropped": slot.dropped,
         "corrupt": states[0]["corrupt"] + bad_frames,
+        "invalid": sum(by_reason.values()),
+        "by_reason": dict(sorted(by_reason.items())),
         "reopened": states[0]["reopened"],
         "interrupted": interrupted,
         "seconds": round(seconds, 3),

@@ -52,7 +52,8 @@ def run_cmd(
     backend: str = typer.Option(None, "--backend", help="torch or onnxruntime (default: torch for a folder, onnxruntime for .onnx)."),
     threads: int = typer.Option(None, "--threads", help="Inference threads (default: the library's choice)."),
     filter: str = typer.Option("none", "--filter", help="Temporal filter on the positions: none, one-euro or kalman."),
-    ros2: str = typer.Option(None, "--ros2", help="Also publish geometry_msgs/PointStamped (m) on this ROS 2 topic."),
+    ros2: str = typer.Option(None, "--ros2", help="Also publish on this ROS 2 topic (m): TipNet as geometry_msgs/PoseWithCovarianceStamped "
+                                                 "(sigma² on the diagonal), a single-frame model as PointStamped."),
     size: str = typer.Option(None, "--size", help="V4L2 only: capture size WxH to ask the camera for."),
     reopen_s: float = typer.Option(10.0, "--reopen-s", help="Live cameras: how long to keep reopening a lost camera, s."),
     max_frames: int = typer.Option(None, "--max-frames", help="Stop after this many estimated frames."),
