@@ -78,3 +78,12 @@ def test_tipnet_beats_the_mean_on_every_axis_and_estimates_orientation(tmp_path,
     ori = net["orientation_deg"]
     assert 0 <= ori["median"] <= ori["p95"] < 30, ori
     assert (tmp_path / "tip" / "report.md").is_file()
+    # It knows when not to trust a frame: the sync flash flagged, good frames not, sigmas that
+    # cover the truth about as often as they say (calibrated on the validation takes).
+    v, cov = net["validity"], net["coverage"]
+    print(json.dumps({"validity": v, "coverage": cov}))
+    assert v["flash_frames"] > 20 and v["flash_flagged"] >= 0.95, v
+    assert v["labelled_flagged"] <= 0.01, v
+    assert 0.5 <= cov["68"] < cov["95"] <= 1.0, cov
+    assert (tmp_path / "tip" / "plots" / "reliability.png").is_file()
+    assert "Uncertainty and validity" in (tmp_path / "tip" / "report.md").read_text()

@@ -1,6 +1,7 @@
 """``report.md`` and ``plots/`` for an evaluated run: the error table per test trajectory and
 overall (and per recording condition when the data names them), predicted against true x, y, z
-over time, the error histogram and error against bend."""
+over time (with the 95 % band of a model that reports sigma), the error histogram and error against
+bend; for such a model also the reliability plot and the validity flags' table."""
 
 from __future__ import annotations
 
@@ -50,6 +51,10 @@ def _plots(folder: Path, pred: pd.DataFrame) -> list[str]:
         for ax, a in zip(axes, "xyz"):
             ax.plot(g["t"], g[a], label="true", lw=1.2)
             ax.plot(g["t"], g[f"p{a}"], label="predicted", lw=1.0)
+            if f"s{a}" in g:
+                half = 1.96 * g[f"s{a}"]
+                ax.fill_between(g["t"], g[f"p{a}"] - half, g[f"p{a}"] + half, color="C1", alpha=0.2, lw=0,
+                                label="95 % band")
             ax.set_ylabel(f"{a} (mm)")
         axes[0].legend(loc="upper right")
         axes[0].set_title(f"trajectory {tid}")
@@ -74,7 +79,65 @@ def _plots(folder: Path, pred: pd.DataFrame) -> list[str]:
     fig.tight_layout()
     fig.savefig(folder / "error_vs_bend.png", dpi=80)
     plt.close(fig)
-    return names + ["error_histogram.png", "error_vs_bend.png"]
+    names += ["error_histogram.png", "error_vs_bend.png"]
+    if all(f"s{a}" in pred for a in "xyz"):
+        _reliability_plot(folder / "reliability.png", pred)
+        names.append("reliability.png")
+    return names
+
+
+def reliability_curve(pred: pd.DataFrame, levels: np.ndarray) -> np.ndarray:
+    """Observed share of (frame, axis) pairs inside the central interval of each nominal level."""
+    from scipy.stats import norm
+
+    err = np.abs(pred[["px", "py", "pz"]].to_numpy() - pred[["x", "y", "z"]].to_numpy())
+    z = (err / pred[["sx", "sy", "sz"]].to_numpy()).ravel()
+    return np.array([(z <= norm.ppf(0.5 + p / 2)).mean() for p in levels])
+
+
+def _reliability_plot(path: Path, pred: pd.DataFrame) -> None:
+    import matplotlib.pyplot as plt
+
+    levels = np.linspace(0.05, 0.99, 40)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--", label="calibrated")
+    ax.plot(levels, reliability_curve(pred, levels), label="all frames")
+    if "flagged" in pred and (~pred["flagged"]).any() and pred["flagged"].any():
+        ax.plot(levels, reliability_curve(pred[~pred["flagged"]], levels), label="frames flagged valid")
+    ax.set_xlabel("nominal interval (share)")
+    ax.set_ylabel("observed share inside")
+    ax.set_title("reliability of sigma (x, y, z)")
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def uncertainty_section(result: dict[str, Any]) -> list[str]:
+    """Coverage of the sigmas and the validity flags, as markdown lines (none for a model without)."""
+    if "coverage" not in result:
+        return []
+    u, cov = result["uncertainty"], result["coverage"]
+    lines = ["## Uncertainty and validity", "",
+             "| frames | 68 % interval holds | 95 % interval holds | mean sigma x / y / z mm | eucl. mean mm |",
+             "|---|---|---|---|---|",
+             f"| all labelled ({result['n_frames']}) | {cov['68']:.3f} | {cov['95']:.3f} | "
+             + " / ".join(f"{u['mean_sigma_mm'][a]:.2f}" for a in "xyz") + f" | {result['euclid_mm']['mean']:.2f} |"]
+    if u.get("unflagged"):
+        cu = u["coverage_unflagged"]
+        lines.append(f"| flagged valid ({u['unflagged']['n_frames']}) | {cu['68']:.3f} | {cu['95']:.3f} | | "
+                     f"{u['unflagged']['euclid_mm']['mean']:.2f} |")
+    if u.get("orientation_coverage"):
+        oc = u["orientation_coverage"]
+        lines += ["", f"Orientation (rotation-vector axes): 68 % interval holds {oc['68']:.3f}, 95 % {oc['95']:.3f}."]
+    v = result.get("validity")
+    if v:
+        share = lambda x: "n/a" if x is None else f"{100 * x:.1f} %"  # noqa: E731
+        reasons = ", ".join(f"{k} {n}" for k, n in v["by_reason"].items()) or "none"
+        lines += ["", f"Validity over all {v['frames']} frames of the part (the sync flash included): {v['flagged']} "
+                      f"flagged ({reasons}); {share(v['flash_flagged'])} of the {v['flash_frames']} flash frames, "
+                      f"{share(v['labelled_flagged'])} of the {v['labelled_frames']} frames with a valid label."]
+    return lines + [""]
 
 
 def write_report(run: str | Path, pred: pd.DataFrame, result: dict[str, Any], meta: dict[str, Any]) -> Path:
@@ -98,6 +161,7 @@ def write_report(run: str | Path, pred: pd.DataFrame, result: dict[str, Any], me
     ]
     if result.get("by_condition"):
         text += ["## By recording condition", "", condition_table(result), ""]
+    text += uncertainty_section(result)
     text += [
         "## Plots",
         "",

@@ -74,9 +74,11 @@ def evaluate(
     if json_out:
         print_json(r)
         return
-    from ..report import metrics_table
+    from ..report import metrics_table, uncertainty_section
 
     typer.echo(metrics_table(r))
+    for line in uncertainty_section(r):  # a model that reports sigma and validity flags
+        typer.echo(line)
     if report:
         typer.echo(f"report: {run / 'report.md'}")
 
