@@ -151,3 +151,34 @@ def test_cli_run_reports_invalid_frames_by_reason_on_stderr(rig):
     assert stats["by_reason"] == {"corrupt": len(DAMAGED), "flash": len(FLASH)} and stats["corrupt"] == len(DAMAGED)
     recs = [json.loads(line) for line in r.stdout.splitlines() if line.strip()]
     assert stats["invalid"] == sum(not x["valid"] for x in recs)
+
+
+def test_demo_live_summary_counts_the_flagged_flash_and_the_95_band(tmp_path):
+    """The demo's live summary over a real twin take (its sync flash included) and the live run's
+    own records: every wholly lit flash frame flagged, and the band share follows the sigmas."""
+    from tipsense.bench import _random_sequence_model
+    from tipsense.demo import _live_vs_truth
+    from tipsense.demo_report import _live_flags_line, _live_plot
+    from tipsense.sim.study import simulate_study
+
+    take = simulate_study(tmp_path / "study", trajectories=1, seconds=2.0, seed=2, size=(64, 48), progress=False)[0]
+    run = _random_sequence_model("tipnet", tmp_path, take / "cam0.mp4")
+    live = tmp_path / "live.jsonl"
+    stats = run_live(run, [str(take / "cam0.mp4"), str(take / "cam1.mp4")], servo=str(take / "servo.csv"), fast=True,
+                     out=str(live))
+    summary = _live_vs_truth(live, take)["summary"]
+    assert summary["flash_flagged_share"] == 1.0 and summary["settled_flagged"] == 0
+    assert summary["flagged_by_reason"] == stats["by_reason"] and stats["by_reason"]["flash"] >= 25
+    assert 0.0 <= summary["inside_95_band"] <= 1.0
+    assert "flash" in _live_flags_line(summary) and "95 % band" in _live_flags_line(summary)
+
+    def with_sigma_times(factor):
+        recs = [{**r, "sigma_mm": [s * factor for s in r["sigma_mm"]]} for r in _jsonl(live)]
+        path = tmp_path / f"live_{factor:g}.jsonl"
+        path.write_text("".join(json.dumps(r) + "\n" for r in recs))
+        return _live_vs_truth(path, take)
+
+    assert with_sigma_times(1e4)["summary"]["inside_95_band"] == 1.0
+    assert with_sigma_times(1e-6)["summary"]["inside_95_band"] == 0.0
+    png = _live_plot(_live_vs_truth(live, take)["frame"], tmp_path / "live.png")
+    assert png.stat().st_size > 10_000

@@ -164,24 +164,68 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
 
 
 def _live_vs_truth(live_jsonl: Path, session_dir: Path) -> dict:
-    """Join the live estimator's output with the simulator's truth for the same frames."""
+    """Join the live estimator's output with the simulator's truth for the same frames; summarise
+    the error after the sync flash, which frames the estimator flagged, and how often the truth
+    lies inside its 95 % band."""
     rows = [json.loads(line) for line in live_jsonl.read_text().splitlines() if line.strip()]
     if not rows:
         raise TipsenseError(f"{live_jsonl}: the live run wrote no poses")
-    live = pd.DataFrame(rows)
+    live = _with_sigma_columns(pd.DataFrame(rows))
     truth = pd.read_csv(session_dir / "truth" / "frames.csv")
     truth = truth[truth["camera"] == "cam0"][["frame_index", "t", "x", "y", "z"]]
     joined = live.rename(columns={"x": "px", "y": "py", "z": "pz", "t": "t_live"}).merge(
         truth, left_on="frame", right_on="frame_index", how="inner"
     )
     # The first second holds the sync flash: the estimator's answer there is meaningless.
-    flash = json.loads((session_dir / "truth" / "truth.json").read_text())["flash"]
+    take = json.loads((session_dir / "truth" / "truth.json").read_text())
+    flash = take["flash"]
     joined["flash"] = (joined["t"] + 0.05 >= flash["on_host_s"]) & (joined["t"] <= flash["off_host_s"] + 0.1)
+    # Frames exposed wholly under the flood light (the window above also holds its half-lit edges).
+    exposure = take["session"]["exposure_s"]["cam0"]
+    joined["fully_lit"] = (joined["t"] >= flash["on_host_s"]) & (joined["t"] + exposure <= flash["off_host_s"])
     settled = joined[joined["t"] > flash["off_host_s"] + 0.1]
     if settled.empty:
         raise TipsenseError(f"{live_jsonl}: no live pose after the sync flash to compare with the truth")
     euclid = position_metrics(settled[["x", "y", "z"]].to_numpy(), settled[["px", "py", "pz"]].to_numpy())["euclid_mm"]
     return {
         "frame": joined,
-        "summary": {"tracked_frames": int(len(settled)), "euclid_mm_mean": euclid["mean"], "euclid_mm_p95": euclid["p95"]},
+        "summary": {"tracked_frames": int(len(settled)), "euclid_mm_mean": euclid["mean"], "euclid_mm_p95": euclid["p95"],
+                    **_flag_summary(joined, settled), **_band_summary(settled)},
     }
+
+
+def _with_sigma_columns(live: pd.DataFrame) -> pd.DataFrame:
+    """``sigma_mm`` lists (null for a model that gives none) as columns sx, sy, sz (NaN where absent)."""
+    if "sigma_mm" not in live:
+        return live
+    sigma = [s if isinstance(s, list) and len(s) == 3 else [float("nan")] * 3 for s in live.pop("sigma_mm")]
+    live[["sx", "sy", "sz"]] = pd.DataFrame(sigma, index=live.index, dtype=float)
+    return live
+
+
+def _flag_summary(joined: pd.DataFrame, settled: pd.DataFrame) -> dict:
+    """Flagged (valid false) frames by reason, the share of the frames wholly lit by the sync flash
+    that were flagged, and how many frames after it were flagged. Empty for a model that flags
+    nothing (no ``valid`` field)."""
+    if "valid" not in joined:
+        return {}
+    flagged = ~joined["valid"].astype(bool)
+    in_flash = joined["fully_lit"].to_numpy()
+    return {
+        "flagged_by_reason": {str(k): int(v) for k, v in joined.loc[flagged, "reason"].value_counts().sort_index().items()},
+        "flash_flagged_share": float(flagged[in_flash].mean()) if in_flash.any() else None,
+        "settled_flagged": int((~settled["valid"].astype(bool)).sum()),
+    }
+
+
+def _band_summary(settled: pd.DataFrame) -> dict:
+    """The share of (frame, axis) pairs after the flash whose truth lies within estimate ± 1.96 sigma
+    (overall and per axis), as evaluate's coverage counts it. Empty without sigma."""
+    if "sx" not in settled:
+        return {}
+    rows = settled[settled[["sx", "sy", "sz"]].notna().all(axis=1)]
+    if rows.empty:
+        return {}
+    inside = {axis: (rows[axis] - rows["p" + axis]).abs() <= 1.96 * rows["s" + axis] for axis in "xyz"}
+    return {"inside_95_band": float(pd.concat(list(inside.values())).mean()),
+            "inside_95_band_by_axis": {axis: float(v.mean()) for axis, v in inside.items()}}

@@ -41,24 +41,97 @@ def _sample_frames(study: Path, out_png: Path, *, per_row: int = 4) -> Path:
     return out_png
 
 
+def _flagged_runs(t: np.ndarray, live: pd.DataFrame) -> list[tuple[float, float, str]]:
+    """(start, end, reason) of each run of consecutive flagged frames (valid false, one reason),
+    each frame covering half a frame period either side of its time."""
+    if "valid" not in live:
+        return []
+    flagged = ~live["valid"].astype(bool).to_numpy()
+    reasons = live["reason"].fillna("").astype(str).to_numpy() if "reason" in live else np.full(len(live), "")
+    half = 0.5 * float(np.median(np.diff(t))) if len(t) > 1 else 1 / 60
+    runs, k = [], 0
+    while k < len(t):
+        if not flagged[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < len(t) and flagged[j + 1] and reasons[j + 1] == reasons[k]:
+            j += 1
+        runs.append((t[k] - half, t[j] + half, reasons[k] or "invalid"))
+        k = j + 1
+    return runs
+
+
+# one light grey per reason, so a plot with several reasons still tells them apart
+_FLAG_GREYS = ("0.82", "0.68", "0.9", "0.6", "0.75", "0.86", "0.64", "0.78")
+
+
 def _live_plot(live: pd.DataFrame, out_png: Path) -> Path:
-    fig, axes = plt.subplots(3, 1, figsize=(8, 5.5), sharex=True)
-    t = live["t"] - live["t"].iloc[0]
+    """Truth and live estimate per axis, the estimate's 95 % band (± 1.96 sigma) where the model gives
+    sigma, the frames the estimator flagged shaded by reason, and the sync flash's extent."""
+    fig, axes = plt.subplots(3, 1, figsize=(8, 6.0), sharex=True)
+    t = (live["t"] - live["t"].iloc[0]).to_numpy()
     flash_t = t[live["flash"].to_numpy()] if "flash" in live else t[:0]
+    runs = _flagged_runs(t, live)
+    greys = {r: _FLAG_GREYS[i % len(_FLAG_GREYS)] for i, r in enumerate(dict.fromkeys(r for _, _, r in runs))}
     for ax, axis in zip(axes, "xyz"):
+        labelled = set()
+        for a, b, reason in runs:
+            ax.axvspan(a, b, color=greys[reason], alpha=0.6, lw=0,
+                       label=None if reason in labelled else f"flagged ({reason})")
+            labelled.add(reason)
         if len(flash_t):
-            ax.axvspan(flash_t.min(), flash_t.max(), color="gold", alpha=0.3,
-                       label="sync flash (no valid estimate)")
+            ax.axvspan(flash_t.min(), flash_t.max(), ymin=0.92, ymax=1.0, color="gold", alpha=0.8,
+                       label="sync flash (truth)")
+        if "s" + axis in live and live["s" + axis].notna().any():
+            est, half = live["p" + axis].to_numpy(), 1.96 * live["s" + axis].to_numpy()
+            ax.fill_between(t, est - half, est + half, color="tab:orange", alpha=0.25, lw=0,
+                            label="95 % band (estimate ± 1.96 sigma)")
         ax.plot(t, live[axis], label="truth (simulator)", lw=1.3)
         ax.plot(t, live["p" + axis], label="live estimate (ONNX)", lw=0.9, ls="--", color="k")
+        ax.set_ylim(*_axis_limits(live, axis))
         ax.set_ylabel(f"{axis} (mm)")
-    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].legend(loc="upper right", fontsize=7, ncol=2)
     axes[-1].set_xlabel("time since first frame (s)")
     fig.suptitle("Live estimator over an unseen test trajectory")
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
     return out_png
+
+
+def _axis_limits(live: pd.DataFrame, axis: str) -> tuple[float, float]:
+    """Y limits that show the truth, the estimate and the band of trusted frames: while the
+    estimate coasts its band widens without bound and would flatten everything else."""
+    values = [live[axis].to_numpy(), live["p" + axis].to_numpy()]
+    if "s" + axis in live:
+        trusted = live["valid"].astype(bool).to_numpy() if "valid" in live else np.ones(len(live), bool)
+        est, half = live["p" + axis].to_numpy()[trusted], 1.96 * live["s" + axis].to_numpy()[trusted]
+        values += [est - half, est + half]
+    v = np.concatenate(values)
+    v = v[np.isfinite(v)]
+    lo, hi = (float(v.min()), float(v.max())) if len(v) else (0.0, 1.0)
+    pad = max(0.08 * (hi - lo), 0.5)
+    return lo - pad, hi + pad
+
+
+def _live_flags_line(lv: dict) -> str:
+    """What the estimator flagged and how often the truth lay in its 95 % band; empty for a model
+    that reports neither."""
+    parts = []
+    if "flagged_by_reason" in lv:
+        by = lv["flagged_by_reason"]
+        flagged = ", ".join(f"{n} {why}" for why, n in by.items()) or "none"
+        parts.append(f"Frames the estimator flagged as not to be trusted: {sum(by.values())} ({flagged})")
+        if lv.get("flash_flagged_share") is not None:
+            parts.append(f"{lv['flash_flagged_share']:.0%} of the sync flash's frames flagged, "
+                         f"{lv.get('settled_flagged', 0)} of the {lv.get('tracked_frames', '?')} frames after it")
+    if lv.get("inside_95_band") is not None:
+        ax = lv.get("inside_95_band_by_axis", {})
+        per_axis = ", ".join(f"{a} {v:.0%}" for a, v in ax.items())
+        parts.append(f"after the flash the truth lies inside the 95 % band (estimate ± 1.96 sigma) for "
+                     f"{lv['inside_95_band']:.1%} of (frame, axis) pairs ({per_axis})")
+    return "; ".join(parts) + "." if parts else ""
 
 
 def _error_rows(networks: dict, baselines: dict) -> list[list[object]]:
@@ -184,6 +257,9 @@ def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Pa
         f"{lv.get('frames', '?')} frames, {lv.get('dropped', 0)} dropped, mean error against the "
         f"simulator's truth {lv['euclid_mm_mean']:.2f} mm (p95 {lv['euclid_mm_p95']:.2f} mm) after the sync flash."
     )
+    flags = _live_flags_line(lv)
+    if flags:
+        doc.paragraph(flags)
     doc.image(_live_plot(live, plots / "live_tracking.png").relative_to(out), "Live estimate vs truth")
     doc.image(video.relative_to(out), "Annotated video: camera frame beside true (solid) and predicted (dashed) position")
 
