@@ -64,11 +64,13 @@ def rig(tmp_path_factory):
     cam0 = encode_clip(d / "cam0.mp4", _frames(0))
     cam1 = encode_clip(d / "cam1.mp4", _frames(1), times=0.502 + np.arange(N) / FPS)
     damaged = _break_packets(cam0, d / "damaged.mp4", DAMAGED)
+    kept = np.setdiff1d(np.arange(N), [DAMAGED[0], DAMAGED[0] + 5])  # cam1 lost frame 20 and frame 25
+    cam1_gaps = encode_clip(d / "cam1_gaps.mp4", _frames(1)[kept].copy(), times=0.502 + kept / FPS)
     servo = d / "servo.csv"
     servo.write_text("t,goal_deg,present_deg\n" + "".join(f"{a:.2f},0,{30 + 20 * np.sin(3 * a):.3f}\n"
                                                           for a in np.arange(0.3, 1.8, 0.01)))
     luma = np.concatenate([luma_clip(cam0), luma_clip(cam1)])
-    return {"cam0": cam0, "cam1": cam1, "damaged": damaged, "servo": servo, "dir": d,
+    return {"cam0": cam0, "cam1": cam1, "damaged": damaged, "cam1_gaps": cam1_gaps, "servo": servo, "dir": d,
             "run": make_tipnet_folder(d / "run", luma),
             "run_position": make_tipnet_folder(d / "run_position", luma, orientation=False)}
 
@@ -85,8 +87,8 @@ def _break_packets(clip, out, frames):
     return out
 
 
-def _run(rig, out, *, cam0="cam0", model="run"):
-    return run_live(rig[model], [str(rig[cam0]), str(rig["cam1"])], servo=str(rig["servo"]), fast=True, out=str(out))
+def _run(rig, out, *, cam0="cam0", cam1="cam1", model="run"):
+    return run_live(rig[model], [str(rig[cam0]), str(rig[cam1])], servo=str(rig["servo"]), fast=True, out=str(out))
 
 
 def _jsonl(path):
@@ -120,6 +122,14 @@ def test_undecodable_frames_mid_stream_come_out_flagged_corrupt(rig, tmp_path):
     assert stats["corrupt"] == len(DAMAGED) and stats["captured"] == N - len(DAMAGED)
     assert stats["by_reason"] == {"corrupt": len(DAMAGED), "flash": len(FLASH)}
     assert stats["invalid"] == sum(not r["valid"] for r in recs) == len(DAMAGED) + len(FLASH)
+
+
+def test_an_unreadable_frame_is_corrupt_even_without_a_partner_and_a_gap_alone_is_unpaired(rig, tmp_path):
+    stats = _run(rig, tmp_path / "poses.jsonl", cam0="damaged", cam1="cam1_gaps")
+    recs = _jsonl(tmp_path / "poses.jsonl")
+    assert [(r["frame"], r["reason"]) for r in recs if not r["valid"]] == [
+        (8, "flash"), (9, "flash"), (20, "corrupt"), (21, "corrupt"), (25, "unpaired")]
+    assert "cam1 frame" in recs[25]["detail"] and stats["unpaired"] == 2  # frame 20 had no partner either
 
 
 def test_csv_columns_in_order_with_and_without_orientation(rig, tmp_path):

@@ -5,12 +5,14 @@ datagrams or a ROS 2 topic.
 A two-camera model (TipNet) takes one source per camera: the first drives the stream, and each of
 its frames is paired with the other camera's frame nearest in time (within half a frame, as
 ``tipsense.sequences`` pairs them for training; further apart, the estimate is made but marked
-invalid, reason ``unpaired``, and does not update the model's state). A sequence model's records
-carry ``valid``, a ``reason`` when not valid (flash, saturated, dark, frozen, corrupt, unfamiliar,
-unpaired) and the estimate's sigma; frames the decoder could not read reach it as None and come
-out as records with reason ``corrupt`` (single-frame models skip them). A model trained with the servo angle reads it from
-a servo log (``present_deg`` interpolated at the frame's time) or from UDP datagrams the controller
-sends (see docs/formats.md, "Servo angles over UDP").
+invalid, reason ``unpaired``, and does not update the model's state). A model trained with the
+servo angle reads it from a servo log (``present_deg`` interpolated at the frame's time) or from
+UDP datagrams the controller sends (see docs/formats.md, "Servo angles over UDP").
+
+A sequence model's records carry ``valid``, a ``reason`` when not valid (flash, saturated, dark,
+frozen, corrupt, unfamiliar, unpaired) and the estimate's sigma; frames the decoder could not
+read reach it as None and come out as records with reason ``corrupt`` (single-frame models skip
+them).
 
 Real time means never falling behind: a capture thread reads the source at its own rate into a
 one-slot buffer and the estimator always takes the newest frame; a frame overwritten before it was
@@ -887,9 +889,11 @@ def run_live(
                 if servo_in is not None and servo_deg is None:
                     no_servo += 1  # the controller has not sent an angle yet
                     continue
+                # An unreadable primary frame is corrupt whether or not its partner was near.
+                flag = "unpaired" if detail is not None and fr.image is not None else None
                 try:
                     e = est.estimate(tuple(images) if est.is_sequence else images[0], fr.t, servo_deg=servo_deg,
-                                     valid=detail is None, reason=None if detail is None else "unpaired")
+                                     valid=flag is None, reason=flag)
                 except InputError:
                     bad_frames += 1  # a frame of the wrong shape from a misbehaving source
                     continue
