@@ -3,13 +3,13 @@ validity flag's rates over the test takes' videos (sync flash included), and wha
 study recorded under conditions unlike the training study.
 
     python benchmarks/uncertainty.py [--out DIR] [--trajectories 15] [--seconds 10] [--epochs 20]
-                                     [--conditions free,contact,payload,push] [--ambient 1.3,4]
+                                     [--conditions free,contact,payload,push] [--ambient 2,4]
                                      [--data DATASET --run RUN]
 
 Simulates a study (or takes --data and --run), prepares and trains TipNet with the defaults,
 evaluates the test part, then simulates two small studies of new takes of new finger builds: one
 under lighting drawn as the study's is (the familiar control) and, the same takes again, in rooms
-with ambient light ``--ambient`` (default 1.3 and 4, where the study draws 0..1.2), and evaluates
+with ambient light ``--ambient`` (default 2 and 4, where the study draws 0..1.2), and evaluates
 the model on all of their frames. Prints a short report and one JSON line
 last. On 2 CPU cores the default run takes about 6 minutes, most of it simulation.
 """
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--conditions", default="free,contact,payload,push")
-    ap.add_argument("--ambient", default="1.3,4", help="room light levels of the unfamiliar studies, comma-separated")
+    ap.add_argument("--ambient", default="2,4", help="room light levels of the unfamiliar studies, comma-separated")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--run", type=Path, default=None)

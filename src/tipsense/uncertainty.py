@@ -27,8 +27,13 @@ from . import sequences as S
 from .metrics import Z68, Z95, coverage
 from .validity import COAST_FRAMES, Coasting, Validity, check_take, fit_checks
 
-NOVELTY_QUANTILE = 0.998  # of validation frames; the limit is this quantile times NOVELTY_MARGIN
-NOVELTY_MARGIN = 1.5
+# The novelty limit: NOVELTY_MARGIN times the NOVELTY_QUANTILE of the training frames' or the
+# validation frames' novelty, whichever is higher, and at least NOVELTY_FLOOR (training frames score
+# about 1). Measured on two 15-take studies: every unseen take of the rig's own lighting scored at
+# most 6.4 at its 99.8th percentile, a room at ambient 4 (the study draws 0..1.2) 24-39 at its median.
+NOVELTY_QUANTILE = 0.998
+NOVELTY_MARGIN = 2.0
+NOVELTY_FLOOR = 4.0
 _MAX_FIT_FRAMES = 4096
 
 
@@ -134,8 +139,9 @@ def _features(model, seq: S.SequenceData, luma_index: np.ndarray, device, batch:
     return np.concatenate(out).astype(np.float64)
 
 
-def fit_novelty(model, seq, takes, masks, device, checks) -> None:
-    """Set the model's novelty mean and scale from training frames' image features."""
+def fit_novelty(model, seq, takes, masks, device, checks) -> np.ndarray:
+    """Set the model's novelty mean and scale from training frames' image features; returns those
+    frames' novelty."""
     from .validity import check_frames
 
     rows = np.concatenate([tk.luma_index[m & tk.ok] for tk, m in zip(takes, masks)])
@@ -152,6 +158,7 @@ def fit_novelty(model, seq, takes, masks, device, checks) -> None:
     with torch.no_grad():
         model.novelty_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
         model.novelty_scale.copy_(torch.from_numpy(scale.astype(np.float32)))
+    return (((z - mean) * scale) ** 2).mean(1)
 
 
 def _set_limit(model, limit: float) -> None:
@@ -163,16 +170,20 @@ def calibrate(model, seq: S.SequenceData, takes: list[S.Take], masks: dict[str, 
               seed: int = 0) -> tuple[Validity, dict]:
     """Fit the validity checks, novelty and sigma temperatures (see the module docstring); sets the
     model's buffers and returns the Validity for model.json and the calibration figures."""
+    with torch.no_grad():  # start from the raw head, so that calibrating again gives the same model
+        model.sigma_scale.copy_(model.target_std)
+        model.sigma_rot_scale.fill_(float(np.degrees(1.0)))
     rows = np.concatenate([tk.luma_index[m & tk.ok].reshape(-1) for tk, m in zip(takes, masks["train"])])
     checks = fit_checks(S.read_luma(seq, _sample(rows, _MAX_FIT_FRAMES)))
-    fit_novelty(model, seq, takes, masks["train"], device, checks)
+    train_novelty = fit_novelty(model, seq, takes, masks["train"], device, checks)
     val = [(tk, m) for tk, m in zip(takes, masks["val"]) if (m & tk.ok).any()]
-    # 1. novelty limit from the validation frames the cheap checks pass
+    # 1. novelty limit from the training and validation frames the cheap checks pass
     _set_limit(model, 1e30)
     validity = Validity(checks=checks, coasting=Coasting(max_frames=COAST_FRAMES, growth=0.0))
     runs = [run_take(model, seq, tk, device, validity) for tk, _ in val]
-    nov = np.concatenate([r.novelty[r.valid & m] for r, (tk, m) in zip(runs, val)])
-    limit = float(np.quantile(nov, NOVELTY_QUANTILE) * NOVELTY_MARGIN)
+    val_novelty = np.concatenate([r.novelty[r.valid & m] for r, (tk, m) in zip(runs, val)])
+    limit = float(max(NOVELTY_FLOOR, NOVELTY_MARGIN * max(np.quantile(train_novelty, NOVELTY_QUANTILE),
+                                                           np.quantile(val_novelty, NOVELTY_QUANTILE))))
     _set_limit(model, limit)
     validity = replace(validity, novelty_limit=limit)
     # 2. temperatures on valid-flagged, labelled validation frames
