@@ -243,6 +243,18 @@ def write_demo_report(out: Path, summary: dict, *, live: pd.DataFrame, video: Pa
                 for cond in sorted(by_cond)]
         doc.paragraph("Euclidean MSE (mm²) by recording condition:")
         doc.table(["condition", *networks, *(f"baseline {b}" for b in baselines)], rows)
+    tip = networks.get("TipNet", {})
+    if "coverage" in tip:
+        cov, v = tip["coverage"], tip.get("validity", {})
+        line = (f"TipNet's own trust on the test takes: the truth lies within its 68 % interval (± 1 sigma) for "
+                f"{cov['68']:.1%} and within its 95 % interval for {cov['95']:.1%} of the (frame, axis) pairs "
+                "(calibrated on the validation takes; see the reliability plot below)")
+        if v:
+            line += (f"; over every test frame, the sync flash included, it flagged {v['flagged']} of {v['frames']} "
+                     f"({', '.join(f'{k} {n}' for k, n in v['by_reason'].items()) or 'none'}), "
+                     f"{(v['flash_flagged'] or 0):.0%} of the flash frames and {(v['labelled_flagged'] or 0):.1%} of "
+                     "the frames with a valid label")
+        doc.paragraph(line + ".")
     if predictions:
         doc.image(_bend_plot(predictions, plots / "error_vs_bend.png").relative_to(out), "Error against bend, both networks")
     for folder in ("run", "run_simplecnn"):

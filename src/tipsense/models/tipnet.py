@@ -117,6 +117,7 @@ class TipNet(nn.Module):
         hidden: int = 64,
         pool: int = 1,
         stem: str = "patch4",
+        appearance: bool = True,
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -124,7 +125,8 @@ class TipNet(nn.Module):
         self.options = {"cameras": int(cameras), "servo": bool(servo), "temporal": temporal,
                         "orientation": bool(orientation), "widths": [int(w) for w in widths],
                         "strides": None if strides is None else [int(v) for v in strides],
-                        "keypoints": int(keypoints), "hidden": int(hidden), "pool": int(pool), "stem": stem}
+                        "keypoints": int(keypoints), "hidden": int(hidden), "pool": int(pool), "stem": stem,
+                        "appearance": bool(appearance)}
         if temporal not in ("gru", "none"):
             raise ValueError(f"temporal must be 'gru' or 'none', got {temporal!r}")
         if outputs != 3:
@@ -148,7 +150,9 @@ class TipNet(nn.Module):
         with torch.no_grad():
             h, w = self.trunk(torch.zeros(1, 1, height // self.pool, width // self.pool)).shape[-2:]
         self.keypoints = SpatialSoftArgmax(c_in, keypoints, (h, w))
-        per_camera = 2 * keypoints + c_in
+        # appearance: the trunk's channel means beside the keypoints (brightness, leak light)
+        self.appearance = bool(appearance)
+        per_camera = 2 * keypoints + (c_in if self.appearance else 0)
         self.features = self.cameras * per_camera  # image features per frame, all cameras
         # What a frame that must not be trusted contributes instead of its image features (learned).
         self.no_image = nn.Parameter(torch.zeros(self.features))
@@ -192,7 +196,8 @@ class TipNet(nn.Module):
         if self.pool > 1:
             x = F.avg_pool2d(x, self.pool)
         feat = self.trunk(x)
-        per_cam = torch.cat([self.keypoints(feat), feat.mean(dim=(2, 3))], dim=1)
+        parts = [self.keypoints(feat)] + ([feat.mean(dim=(2, 3))] if self.appearance else [])
+        per_cam = torch.cat(parts, dim=1)
         return per_cam.reshape(n, -1)
 
     def novelty(self, z: torch.Tensor) -> torch.Tensor:
