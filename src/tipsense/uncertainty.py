@@ -12,7 +12,8 @@ they report are the live estimator's.
 2. the familiarity of image features: their mean and spread over training frames, and the
    novelty limit as a high quantile of the validation frames' novelty;
 3. one temperature per position axis and one for the orientation sigma, chosen on the
-   validation split so that the 68 % and 95 % intervals hold as often as they say;
+   validation split so that the 68 % and 95 % intervals hold as often as they say, and pulled
+   toward the head's own scale as if that were one more validation take;
 4. how fast sigma grows while coasting, from validation takes with runs of frames dropped.
 """
 
@@ -32,6 +33,8 @@ from .validity import COAST_FRAMES, Coasting, Validity, check_take, fit_checks
 # about 1). Measured on two 15-take studies: every unseen take of the rig's own lighting scored at
 # most 6.4 at its 99.8th percentile, a room at ambient 4 (the study draws 0..1.2) 24-39 at its median.
 NOVELTY_QUANTILE = 0.998
+TEMPERATURE_PRIOR_TAKES = 1.0
+COAST_GROWTH_FLOOR = 0.02  # sigma grows at least 2 % per coasted frame (+30 % at the reset)
 NOVELTY_MARGIN = 2.0
 NOVELTY_FLOOR = 4.0
 _MAX_FIT_FRAMES = 4096
@@ -125,6 +128,19 @@ def _fit_scale(z: np.ndarray) -> float:
     return float(grid[int(np.argmin(cost))])
 
 
+def _shrink(temperature: np.ndarray, takes: int) -> np.ndarray:
+    """The validation temperature pulled toward 1 (the head's own scale, learned on the training
+    takes' errors) as if that were TEMPERATURE_PRIOR_TAKES more validation takes.
+
+    Frames of one take err together, so a validation split holds as many independent samples of
+    "how wrong on a new take" as it has takes: two or three. Fitted on them alone, the temperature
+    shrank the demo's z sigma 6x to what its two validation takes needed, and the 95 % interval then
+    held for 57 % of the test frames; with the prior 95 %. Chosen among 0.5, 1 and 2 prior takes on
+    three studies (docs/uncertainty.md), where 1 put all three in the 60-76 % / 90-98 % bands.
+    """
+    return np.sqrt((takes * np.square(temperature) + TEMPERATURE_PRIOR_TAKES) / (takes + TEMPERATURE_PRIOR_TAKES))
+
+
 def _sample(idx: np.ndarray, limit: int) -> np.ndarray:
     idx = np.sort(idx)
     return idx if len(idx) <= limit else idx[np.linspace(0, len(idx) - 1, limit).round().astype(int)]
@@ -191,14 +207,14 @@ def calibrate(model, seq: S.SequenceData, takes: list[S.Take], masks: dict[str, 
     sel = [r.valid & m & tk.ok for r, (tk, m) in zip(runs, val)]
     z_pos = np.concatenate([np.abs(r.pos[s] - tk.xyz[s]) / r.sigma_mm[s] for r, s, (tk, _) in zip(runs, sel, val)])
     # one temperature per axis: the axes' errors differ in kind (x bends, y barely moves)
-    t_pos = np.array([_fit_scale(z_pos[:, k]) for k in range(3)])
+    t_pos = _shrink(np.array([_fit_scale(z_pos[:, k]) for k in range(3)]), len(val))
     t_rot = 1.0
     if model.orientation:
         from .train_seq import _rotation_targets
 
         z_rot = np.concatenate([np.abs(rotation_error_deg(r.rot[s], _rotation_targets(tk.quat[s]))) / r.sigma_deg[s][:, None]
                                 for r, s, (tk, _) in zip(runs, sel, val)])
-        t_rot = _fit_scale(z_rot.ravel())
+        t_rot = float(_shrink(np.array(_fit_scale(z_rot.ravel())), len(val)))
     with torch.no_grad():
         model.sigma_scale.mul_(torch.from_numpy(t_pos.astype(np.float32)))
         model.sigma_rot_scale.mul_(t_rot)
@@ -212,7 +228,9 @@ def calibrate(model, seq: S.SequenceData, takes: list[S.Take], masks: dict[str, 
         z_coast.append(np.abs(r.pos[s] - tk.xyz[s]) / r.sigma_mm[s])
         runs_coast.append(np.repeat(r.run[s], 3))
     z_coast, runs_coast = np.concatenate(z_coast).ravel(), np.concatenate(runs_coast)
-    growth = _fit_growth(z_coast, runs_coast)
+    # at least COAST_GROWTH_FLOOR: the longer the run, the older what the estimate rests on, even
+    # where the validation takes' coasted frames were already covered without growth
+    growth = max(COAST_GROWTH_FLOOR, _fit_growth(z_coast, runs_coast))
     validity = replace(validity, coasting=Coasting(max_frames=COAST_FRAMES, growth=growth))
     report = {"position_temperature": t_pos.tolist(), "orientation_temperature": t_rot, "novelty_limit": limit,
               "coasting_growth": growth, "validation_frames": int(sum(s.sum() for s in sel)),
