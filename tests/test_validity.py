@@ -11,7 +11,7 @@ import torch
 
 from tipsense.estimator import TipEstimator
 from tipsense.models import load_model, save_model
-from tipsense.validity import FrameChecks, check_frames, check_take, fit_checks
+from tipsense.validity import FrameChecks, check_frames, check_moment, check_take, fit_checks
 
 H, W = 30, 40
 
@@ -55,6 +55,11 @@ def test_fitted_checks_pass_training_like_frames_and_name_each_failure():
     assert check_frames(flat, None, checks).tolist() == ["", "corrupt"]
     take = np.concatenate([good, good[1:]])  # the last frame repeats its predecessor bit for bit
     assert check_take(take, checks).tolist() == ["", "", "frozen"]
+    # the live path's one-moment check gives the same answers (both cameras, in the same order)
+    for batch in (flash, clipped, dark, flat, good):
+        for k in range(len(batch)):
+            assert (check_moment(batch[k], None, checks) or "") == check_frames(batch[k:k + 1], None, checks)[0]
+    assert check_moment(take[2], take[1], checks) == "frozen" and check_moment(take[1], take[0], checks) is None
 
 
 def test_estimator_flags_each_reason_and_coasts_with_growing_sigma(tipnet):

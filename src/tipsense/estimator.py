@@ -37,7 +37,7 @@ import numpy as np
 from .errors import InputError, TipsenseError
 from .postprocess import Chain, quaternion_from_matrix
 from .preprocess import check_frame, luma_small, normalize, resize_frame, to_unit_float
-from .validity import Validity, check_frames
+from .validity import Validity, check_moment
 
 BACKENDS = ("torch", "onnxruntime")
 
@@ -421,7 +421,8 @@ class TipEstimator:
             self._luma_into(k, frame)
             got += 1
         if reason is None:
-            reason = check_frames(self._frames, self._previous, self.validity.checks)[0] or None
+            reason = check_moment(self._frames[0], None if self._previous is None else self._previous[0],
+                                 self.validity.checks)
         if got == len(frames):
             self._previous = self._frames.copy()
         t1 = time.perf_counter()

@@ -43,7 +43,7 @@ class FrameChecks:
     flash_mean: float = 200.0  # frame mean above this: flash
     saturated_share: float = 0.05  # share of clipped pixels above this: saturated
     dark_mean: float = 8.0  # frame mean below this: dark
-    flat_std: float = 0.5  # standard deviation below this (and not dark or flash): corrupt
+    flat_range: float = 2.0  # brightest minus darkest pixel at most this (and not dark or flash): corrupt
 
     def to_json(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -89,10 +89,13 @@ class Validity:
 
 
 def frame_statistics(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-frame mean, standard deviation and clipped share of uint8 frames (..., H, W)."""
+    """Per-frame mean, range (max - min) and clipped share of uint8 frames (..., H, W): integer
+    reductions only, a few microseconds per frame (the live path runs them on every frame)."""
     flat = frames.reshape(*frames.shape[:-2], -1)
-    f = flat.astype(np.float32)
-    return {"mean": f.mean(-1), "std": f.std(-1), "clipped": (flat >= CLIPPED).mean(-1)}
+    n = flat.shape[-1]
+    return {"mean": flat.sum(-1, dtype=np.uint64) / n,
+            "range": flat.max(-1).astype(np.int16) - flat.min(-1),
+            "clipped": np.count_nonzero(flat >= CLIPPED, axis=-1) / n}
 
 
 def fit_checks(frames: np.ndarray) -> FrameChecks:
@@ -104,27 +107,54 @@ def fit_checks(frames: np.ndarray) -> FrameChecks:
         flash_mean=hi + 0.5 * (255.0 - hi),  # half way from the brightest training frame to white
         saturated_share=float(max(DEFAULT_CHECKS.saturated_share, 2.0 * np.percentile(st["clipped"], 99.9))),
         dark_mean=0.4 * lo,
-        flat_std=float(min(DEFAULT_CHECKS.flat_std, 0.25 * np.percentile(st["std"], 0.1))),
+        flat_range=float(min(DEFAULT_CHECKS.flat_range, 0.25 * np.percentile(st["range"], 0.1))),
     )
+
+
+def _rules(st: dict[str, np.ndarray], frozen, checks: FrameChecks) -> list[tuple[str, np.ndarray | None]]:
+    """(reason, per-camera failure) from the most telling reason to the least."""
+    lit = (st["mean"] >= checks.dark_mean) & (st["mean"] <= checks.flash_mean)
+    return [("corrupt", (st["range"] <= checks.flat_range) & lit),
+            ("flash", st["mean"] > checks.flash_mean),
+            ("saturated", st["clipped"] > checks.saturated_share),
+            ("dark", st["mean"] < checks.dark_mean),
+            ("frozen", frozen)]
 
 
 def check_frames(frames: np.ndarray, previous: np.ndarray | None, checks: FrameChecks) -> np.ndarray:
     """Reasons for frames (N, cameras, H, W) uint8, '' where all checks pass. ``previous`` is each
     frame's predecessor on the same cameras (N, cameras, H, W), or None for a stream's first."""
-    st = frame_statistics(frames)  # (N, cameras)
+    frozen = None if previous is None else \
+        (frames.reshape(*frames.shape[:2], -1) == previous.reshape(*previous.shape[:2], -1)).all(-1)
     reason = np.full(frames.shape[0], "", dtype=object)
-    rules = [
-        ("frozen", None if previous is None else
-         (frames.reshape(*frames.shape[:2], -1) == previous.reshape(*previous.shape[:2], -1)).all(-1)),
-        ("dark", st["mean"] < checks.dark_mean),
-        ("saturated", st["clipped"] > checks.saturated_share),
-        ("flash", st["mean"] > checks.flash_mean),
-        ("corrupt", (st["std"] < checks.flat_std) & (st["mean"] >= checks.dark_mean) & (st["mean"] <= checks.flash_mean)),
-    ]
-    for name, bad in rules:  # last assignment wins: the list runs from least to most telling
+    for name, bad in reversed(_rules(frame_statistics(frames), frozen, checks)):  # the most telling last: it wins
         if bad is not None:
             reason[bad.any(axis=1)] = name
     return reason
+
+
+def check_moment(frames: np.ndarray, previous: np.ndarray | None, checks: FrameChecks) -> str | None:
+    """The live path's :func:`check_frames` for one moment, frames (cameras, H, W): the first failing
+    reason, or None. The same rules, camera by camera with scalars and shortcuts (a frame whose
+    brightest pixel is below CLIPPED has no clipped pixels; frames whose sums differ are not
+    equal), because it runs on every live frame: about 10 us for two cameras."""
+    found = []
+    for k, frame in enumerate(frames):
+        flat = frame.reshape(-1)
+        total = int(flat.sum(dtype=np.uint64))
+        mean = total / flat.size
+        hi, lo = int(flat.max()), int(flat.min())
+        clipped = np.count_nonzero(flat >= CLIPPED) / flat.size if hi >= CLIPPED else 0.0
+        lit = checks.dark_mean <= mean <= checks.flash_mean
+        if hi - lo <= checks.flat_range and lit:
+            return "corrupt"
+        found.append((mean > checks.flash_mean, clipped > checks.saturated_share, mean < checks.dark_mean,
+                      previous is not None and total == int(previous[k].sum(dtype=np.uint64))
+                      and np.array_equal(frame, previous[k])))
+    for i, name in enumerate(("flash", "saturated", "dark", "frozen")):
+        if any(f[i] for f in found):
+            return name
+    return None
 
 
 def check_take(frames: np.ndarray, checks: FrameChecks) -> np.ndarray:
