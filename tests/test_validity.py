@@ -58,8 +58,8 @@ def test_fitted_checks_pass_training_like_frames_and_name_each_failure():
     # the live path's one-moment check gives the same answers (both cameras, in the same order)
     for batch in (flash, clipped, dark, flat, good):
         for k in range(len(batch)):
-            assert (check_moment(batch[k], None, checks) or "") == check_frames(batch[k:k + 1], None, checks)[0]
-    assert check_moment(take[2], take[1], checks) == "frozen" and check_moment(take[1], take[0], checks) is None
+            assert (check_moment(batch[k], None, checks)[0] or "") == check_frames(batch[k:k + 1], None, checks)[0]
+    assert check_moment(take[2], take[1], checks)[0] == "frozen" and check_moment(take[1], take[0], checks)[0] is None
 
 
 def test_estimator_flags_each_reason_and_coasts_with_growing_sigma(tipnet):

@@ -256,6 +256,7 @@ class TipEstimator:
             self.has_orientation: bool = io_["orientation"]
             self._frames = np.zeros((1, len(self.cameras), self.input_size[1], self.input_size[0]), np.uint8)
             self._previous: np.ndarray | None = None  # the last frames, for the frozen check
+            self._previous_sums: np.ndarray | None = None  # and their pixel sums
             self._state = backend.initial_state()
             self._run = 0  # invalid frames in a row
             self.validity = Validity.from_meta(meta)
@@ -420,11 +421,12 @@ class TipEstimator:
                 continue
             self._luma_into(k, frame)
             got += 1
+        sums = None  # the frames' pixel sums, where the checks computed them
         if reason is None:
-            reason = check_moment(self._frames[0], None if self._previous is None else self._previous[0],
-                                 self.validity.checks)
-        if got == len(frames):
-            self._previous = self._frames.copy()
+            reason, sums = check_moment(self._frames[0], None if self._previous is None else self._previous[0],
+                                        self.validity.checks, previous_sums=self._previous_sums)
+        if got == len(frames):  # a complete moment: the next one's frozen check compares with it
+            self._previous, self._previous_sums = self._frames.copy(), sums
         t1 = time.perf_counter()
         xyz, rot, self._state, sigma, sigma_deg, novelty = self._backend.step(self._frames, servo, self._state,
                                                                               reason is None)
@@ -451,7 +453,7 @@ class TipEstimator:
         self._check_open()
         if self.is_sequence:
             self._state = self._backend.initial_state()
-            self._previous, self._run = None, 0
+            self._previous, self._previous_sums, self._run = None, None, 0
         self.postprocess.reset()
 
     def estimate_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:

@@ -133,28 +133,33 @@ def check_frames(frames: np.ndarray, previous: np.ndarray | None, checks: FrameC
     return reason
 
 
-def check_moment(frames: np.ndarray, previous: np.ndarray | None, checks: FrameChecks) -> str | None:
+def check_moment(frames: np.ndarray, previous: np.ndarray | None, checks: FrameChecks, *,
+                 previous_sums: np.ndarray | None = None) -> tuple[str | None, np.ndarray]:
     """The live path's :func:`check_frames` for one moment, frames (cameras, H, W): the first failing
-    reason, or None. The same rules, camera by camera with scalars and shortcuts (a frame whose
-    brightest pixel is below CLIPPED has no clipped pixels; frames whose sums differ are not
-    equal), because it runs on every live frame: about 10 us for two cameras."""
-    found = []
-    for k, frame in enumerate(frames):
-        flat = frame.reshape(-1)
-        total = int(flat.sum(dtype=np.uint64))
-        mean = total / flat.size
-        hi, lo = int(flat.max()), int(flat.min())
-        clipped = np.count_nonzero(flat >= CLIPPED) / flat.size if hi >= CLIPPED else 0.0
-        lit = checks.dark_mean <= mean <= checks.flash_mean
-        if hi - lo <= checks.flat_range and lit:
-            return "corrupt"
-        found.append((mean > checks.flash_mean, clipped > checks.saturated_share, mean < checks.dark_mean,
-                      previous is not None and total == int(previous[k].sum(dtype=np.uint64))
-                      and np.array_equal(frame, previous[k])))
-    for i, name in enumerate(("flash", "saturated", "dark", "frozen")):
-        if any(f[i] for f in found):
-            return name
-    return None
+    reason (or None) and the frames' pixel sums, to hand back as ``previous_sums`` with the next
+    moment. The same rules with shortcuts, because it runs on every live frame: one reduction of
+    each kind over all cameras, no clipped-pixel count where no pixel reaches CLIPPED, and no
+    comparison with the previous frames where their sums differ."""
+    flat = frames.reshape(frames.shape[0], -1)
+    sums = flat.sum(axis=1, dtype=np.uint64)
+    mean = sums / flat.shape[1]
+    hi, lo = flat.max(axis=1), flat.min(axis=1)
+    lit = (mean >= checks.dark_mean) & (mean <= checks.flash_mean)
+    if ((hi.astype(np.int16) - lo <= checks.flat_range) & lit).any():
+        return "corrupt", sums
+    if (mean > checks.flash_mean).any():
+        return "flash", sums
+    if (hi >= CLIPPED).any() and (np.count_nonzero(flat >= CLIPPED, axis=1) / flat.shape[1] > checks.saturated_share).any():
+        return "saturated", sums
+    if (mean < checks.dark_mean).any():
+        return "dark", sums
+    if previous is not None:
+        before = previous.reshape(previous.shape[0], -1).sum(axis=1, dtype=np.uint64) if previous_sums is None \
+            else previous_sums
+        same = sums == before
+        if same.any() and any(np.array_equal(frames[k], previous[k]) for k in np.flatnonzero(same)):
+            return "frozen", sums
+    return None, sums
 
 
 def check_take(frames: np.ndarray, checks: FrameChecks) -> np.ndarray:
