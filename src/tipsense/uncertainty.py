@@ -10,7 +10,7 @@ they report are the live estimator's.
 
 1. the cheap checks' thresholds, from the training frames;
 2. the familiarity of image features: their mean and spread over training frames, and the
-   novelty limit as a high quantile of the validation frames' novelty;
+   novelty limit from a high quantile of the training and validation frames' novelty;
 3. one temperature per position axis and one for the orientation sigma, chosen on the
    validation split so that the 68 % and 95 % intervals hold as often as they say, and pulled
    toward the head's own scale as if that were one more validation take;
@@ -33,10 +33,10 @@ from .validity import COAST_FRAMES, Coasting, Validity, check_take, fit_checks
 # about 1). Measured on two 15-take studies: every unseen take of the rig's own lighting scored at
 # most 6.4 at its 99.8th percentile, a room at ambient 4 (the study draws 0..1.2) 24-39 at its median.
 NOVELTY_QUANTILE = 0.998
-TEMPERATURE_PRIOR_TAKES = 1.0
-COAST_GROWTH_FLOOR = 0.02  # sigma grows at least 2 % per coasted frame (+30 % at the reset)
 NOVELTY_MARGIN = 2.0
 NOVELTY_FLOOR = 4.0
+TEMPERATURE_PRIOR_TAKES = 1.0  # see _shrink
+COAST_GROWTH_FLOOR = 0.02  # sigma grows at least 2 % per coasted frame (+30 % at the reset)
 _MAX_FIT_FRAMES = 4096
 
 
