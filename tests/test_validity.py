@@ -143,3 +143,18 @@ def test_default_checks_apply_to_a_model_without_fitted_thresholds():
     d = FrameChecks()
     white = np.full((1, 1, H, W), 255, np.uint8)
     assert check_frames(white, None, d).tolist() == ["flash"]
+
+
+def test_a_model_json_with_validity_it_cannot_use_is_a_clear_error(tipnet, tmp_path):
+    """Not a TypeError traceback: the file is named and the way out given."""
+    import shutil
+
+    from tipsense.errors import InputError
+
+    bad = tmp_path / "bad"
+    shutil.copytree(tipnet, bad)
+    meta = json.loads((bad / "model.json").read_text())
+    meta["validity"]["checks"]["flat_std"] = 0.5  # a key no version of the checks knows
+    (bad / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=r"bad/model.json: validity: .*flat_std.*retrain"):
+        TipEstimator.load(bad)

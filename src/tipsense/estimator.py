@@ -259,7 +259,7 @@ class TipEstimator:
             self._previous_sums: np.ndarray | None = None  # and their pixel sums
             self._state = backend.initial_state()
             self._run = 0  # invalid frames in a row
-            self.validity = Validity.from_meta(meta)
+            self.validity = Validity.from_meta(meta, source if source.is_file() else source / "model.json")
         else:
             self.cameras, self.uses_servo, self.has_orientation = [self.camera], False, False
 

@@ -116,7 +116,7 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
         split_obj = D.read_split(run / "split.json")
     dev = torch.device(device)
     model.to(dev)
-    validity = Validity.from_meta(meta)
+    validity = Validity.from_meta(meta, run / "model.json")
     frame_reasons = pd.read_parquet(seq.path / "frames.parquet", columns=["trajectory", "camera", "frame_index",
                                                                          "invalid_reason"])
     parts, flags = [], []

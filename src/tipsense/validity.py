@@ -80,12 +80,20 @@ class Validity:
                 "coasting": self.coasting.to_json()}
 
     @classmethod
-    def from_meta(cls, meta: dict[str, Any]) -> Validity:
+    def from_meta(cls, meta: dict[str, Any], where=None) -> Validity:
+        """From model.json's ``validity`` (defaults where it has none); an InputError naming
+        ``where`` (the model.json or .onnx file) for keys or values it cannot use."""
         v = meta.get("validity") or {}
-        limit = v.get("novelty_limit")
-        return cls(checks=FrameChecks(**(v.get("checks") or {})),
-                   novelty_limit=float("inf") if limit is None else float(limit),
-                   coasting=Coasting(**(v.get("coasting") or {})))
+        try:
+            limit = v.get("novelty_limit")
+            return cls(checks=FrameChecks(**{k: float(x) for k, x in (v.get("checks") or {}).items()}),
+                       novelty_limit=float("inf") if limit is None else float(limit),
+                       coasting=Coasting(**(v.get("coasting") or {})))
+        except (TypeError, ValueError, AttributeError) as e:
+            from .errors import InputError
+
+            raise InputError(where, f"validity: {e} (a model written by another tipsense version? retrain it, "
+                                    f"or train it again with --resume to recalibrate)") from None
 
 
 def frame_statistics(frames: np.ndarray) -> dict[str, np.ndarray]:
