@@ -27,8 +27,16 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 TRAIN = ["--model", "simplecnnmini", "--batch-size", "16", "--device", "cpu", "--patience", "500"]
 
 
+def _as_from_a_terminal() -> None:
+    # A command started in the background of a non-interactive shell (CI runners, `cmd &`) inherits
+    # SIGINT ignored, and Python then leaves it ignored: Ctrl-C is what a terminal delivers, so the
+    # command under test gets SIGINT as a terminal's child has it.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([TIPSENSE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
+    return subprocess.Popen([TIPSENSE, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV,
+                            preexec_fn=_as_from_a_terminal)
 
 
 def wait_for(p: subprocess.Popen, found, what: str, timeout: float = 60.0):
