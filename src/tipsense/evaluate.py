@@ -117,8 +117,6 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
     dev = torch.device(device)
     model.to(dev)
     validity = Validity.from_meta(meta, run / "model.json")
-    frame_reasons = pd.read_parquet(seq.path / "frames.parquet", columns=["trajectory", "camera", "frame_index",
-                                                                         "invalid_reason"])
     parts, flags = [], []
     for tid in seq.trajectories:
         tk = seq.takes[tid]
@@ -127,7 +125,7 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
             continue
         r = run_take(model, seq, tk, dev, validity)
         sel = tk.ok & part
-        flags.append(_flag_table(tid, tk, r, part, frame_reasons, seq.cameras[0]))
+        flags.append(_flag_table(tk, r, part))
         if not sel.any():
             continue
         df = pd.DataFrame({"trajectory": tid, "camera": seq.cameras[0], "frame_index": tk.frame_index[sel],
@@ -154,11 +152,10 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
     return out
 
 
-def _flag_table(tid: str, tk, r, part: np.ndarray, frame_reasons: pd.DataFrame, camera: str) -> pd.DataFrame:
+def _flag_table(tk, r, part: np.ndarray) -> pd.DataFrame:
     """Every frame of the part of one take: what prepare said of its label, what the estimator flagged."""
-    prep = frame_reasons[(frame_reasons["trajectory"] == tid) & (frame_reasons["camera"] == camera)]
-    label = pd.Series(prep["invalid_reason"].to_numpy(str), index=prep["frame_index"].to_numpy())
-    return pd.DataFrame({"labelled": tk.ok[part], "prepare_reason": label.reindex(tk.frame_index[part]).fillna("").to_numpy(),
+    prepare_reason = tk.label_reason if tk.label_reason is not None else np.where(tk.ok, "", "unknown")
+    return pd.DataFrame({"labelled": tk.ok[part], "prepare_reason": prepare_reason[part],
                          "reason": r.reason[part].astype(str)})
 
 

@@ -40,6 +40,7 @@ class Take:
     servo: np.ndarray | None  # (n,) degrees, None when the dataset has no servo log
     frame_index: np.ndarray  # (n,) the primary camera's frame numbers
     condition: str = ""
+    label_reason: np.ndarray | None = None  # (n,) why prepare gave the primary frame no label ('' labelled)
 
 
 @dataclass
@@ -126,8 +127,10 @@ def open_sequences(path: str | Path, cameras: tuple[str, ...] | list[str] = ("ca
         ok &= np.isfinite(xyz).all(1)
         servo = prim["servo_deg"].to_numpy(np.float32) if has_servo else None
         cond = str(prim["condition"].iloc[0]) if "condition" in prim and pd.notna(prim["condition"].iloc[0]) else ""
+        label_reason = prim["invalid_reason"].fillna("").to_numpy(str) if "invalid_reason" in prim else None
         takes[str(tid)] = Take(id=str(tid), t=t, luma_index=np.stack(idx, 1), cache_index=idx[0], ok=ok, paired=all_paired, xyz=xyz,
-                               quat=quat, servo=servo, frame_index=prim["frame_index"].to_numpy(np.int64), condition=cond)
+                               quat=quat, servo=servo, frame_index=prim["frame_index"].to_numpy(np.int64), condition=cond,
+                               label_reason=label_reason)
     if not takes:
         raise InputError(pq, f"camera {cameras[0]!r} has no frames")
     return SequenceData(path=path, info=info, cameras=tuple(cameras), takes=takes, luma=luma)

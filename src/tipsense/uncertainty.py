@@ -147,10 +147,11 @@ def _sample(idx: np.ndarray, limit: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def _features(model, seq: S.SequenceData, luma_index: np.ndarray, device, batch: int = 512) -> np.ndarray:
+def _features(model, frames: np.ndarray, device, batch: int = 512) -> np.ndarray:
+    """Image features of uint8 frames (N, cameras, H, W), in batches."""
     out = []
-    for a in range(0, len(luma_index), batch):
-        x = torch.from_numpy(S.read_luma(seq, luma_index[a:a + batch])).to(device).float().div_(255.0)
+    for a in range(0, len(frames), batch):
+        x = torch.from_numpy(frames[a:a + batch]).to(device).float().div_(255.0)
         out.append(model.image_features(x).cpu().numpy())
     return np.concatenate(out).astype(np.float64)
 
@@ -163,8 +164,7 @@ def fit_novelty(model, seq, takes, masks, device, checks) -> np.ndarray:
     rows = np.concatenate([tk.luma_index[m & tk.ok] for tk, m in zip(takes, masks)])
     rows = rows[_sample(np.arange(len(rows)), _MAX_FIT_FRAMES)]
     frames = S.read_luma(seq, rows)
-    rows = rows[check_frames(frames, None, checks) == ""]
-    z = _features(model, seq, rows, device)
+    z = _features(model, frames[check_frames(frames, None, checks) == ""], device)
     mean = z.mean(0)
     # Per-feature standardisation, not full whitening: whitening blows up the directions in which
     # the few training takes happen not to vary, and then flags every new take of the same rig
