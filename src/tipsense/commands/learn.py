@@ -44,18 +44,25 @@ def train(
                   orientation=orientation)
     import os
 
-    if int(os.environ.get("RANK", 0)) != 0:
-        return
-    best = next((h for h in s["history"] if h["epoch"] == s["best_epoch"]), None)
-    summary = {k: v for k, v in s.items() if k != "history"}
-    if best is not None:
-        summary["best_val_mse_mm2"] = best["val_mse"]
-    if json_out:
-        print_json(summary)
-    else:
-        typer.echo(f"{out}: {s['epochs_run']} epochs, best epoch {s['best_epoch']}"
-                   + (f", val MSE {best['val_mse']:.3f} mm² (mean over axes)" if best else "")
-                   + (" (stopped early)" if s["stopped_early"] else ""))
+    if int(os.environ.get("RANK", 0)) == 0:
+        best = next((h for h in s["history"] if h["epoch"] == s["best_epoch"]), None)
+        summary = {k: v for k, v in s.items() if k != "history"}
+        if best is not None:
+            summary["best_val_mse_mm2"] = best["val_mse"]
+        if json_out:
+            print_json(summary)
+        else:
+            typer.echo(f"{out}: {s['epochs_run']} epochs, best epoch {s['best_epoch']}"
+                       + (f", val MSE {best['val_mse']:.3f} mm² (mean over axes)" if best else "")
+                       + (" (stopped early)" if s["stopped_early"] else ""))
+    if int(os.environ.get("WORLD_SIZE", 1)) > 1:
+        # Under torchrun a gloo rank sometimes aborts in the interpreter's teardown, after all
+        # its work ("terminate called without an active exception", no Python frame left; 1 run
+        # in 80 here), and torchrun then fails the whole run. The run folder is complete and the
+        # process group destroyed, so leave without the teardown.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 @app.command()
