@@ -2,12 +2,15 @@
 scored on the unseen test takes (Euclidean MSE, by condition, and the sigmas' coverage).
 
     python benchmarks/tipnet_training_variants.py --data DATASET [--variants default,servo-noise-off,...]
-                                                  [--seed 0] [--epochs 20] [--out DIR]
+                                                  [--seeds 0,1,2] [--epochs 20] [--patience 8] [--out DIR]
 
 Where models_ablation.py varies the architecture, this varies how TipNet is trained: the servo
 angle's per-window noise, the dropped runs of frames that teach coasting, the appearance
-features. Training constants are module attributes of tipsense.train_seq, set here per variant.
-Prints one line per variant and one JSON line last.
+features, the input standardisation. Training constants are module attributes of
+tipsense.train_seq, set here per variant. With several seeds (each its own split and
+initialisation) every variant runs on every seed, and each variant's geometric-mean MSE ratio to
+the default over the seeds is reported: single runs on studies this small move 2-3x. Prints one
+line per run and one JSON line last.
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 import tipsense.train_seq as TS
 from tipsense.evaluate import evaluate_run
@@ -30,6 +35,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "servo-noise-off": ({}, {"SERVO_GAIN_SD": 0.0, "SERVO_OFFSET_SD_DEG": 0.0}),
     "no-dropped-runs": ({}, {"DROP_WINDOW_SHARE": 0.0}),
     "no-appearance": ({"arch": {"appearance": False}}, {}),
+    "image-norm": ({"arch": {"input_norm": "image"}}, {}),  # each image standardised on its own
     "jitter-0.4": ({"jitter": 0.4}, {}),
     "lr-1e-3": ({"lr": 1e-3}, {}),
 }
@@ -39,8 +45,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--variants", default=",".join(VARIANTS))
-    ap.add_argument("--seed", type=int, default=0, help="split and initialisation seed")
+    ap.add_argument("--seeds", default="0", help="comma-separated split and initialisation seeds")
     ap.add_argument("--epochs", type=int, default=20)
+    ap.add_argument("--patience", type=int, default=8, help="early stopping patience (train's default)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     names = args.variants.split(",")
@@ -49,26 +56,36 @@ def main(argv=None) -> int:
         ap.error(f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}")
     out = args.out or Path(tempfile.mkdtemp(prefix="tipnet_variants_"))
     defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE")}
+    seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
-    for name in names:
-        kwargs, constants = VARIANTS[name]
-        for key, value in defaults.items():
-            setattr(TS, key, constants.get(key, value))
-        t0 = time.perf_counter()
-        train(args.data, out / name, split="trajectory", seed=args.seed, epochs=args.epochs, patience=6,
-              progress=False, **kwargs)
-        r = evaluate_run(out / name, report=False)
-        best = json.loads((out / name / "model.json").read_text())["training"]["best_epoch"]
-        row = {"name": name, "mse_sum_mm2": r["mse_sum_mm2"],
-               "by_condition": {c: m["mse_sum_mm2"] for c, m in r.get("by_condition", {}).items()},
-               "coverage": r.get("coverage"), "best_epoch": best, "seconds": round(time.perf_counter() - t0, 1)}
-        rows.append(row)
-        print(f"{name:18s} {row['mse_sum_mm2']:8.1f} mm²  "
-              + "  ".join(f"{c} {v:.1f}" for c, v in row["by_condition"].items()) + f"  best epoch {best}", flush=True)
+    for seed in seeds:
+        for name in names:
+            kwargs, constants = VARIANTS[name]
+            for key, value in defaults.items():
+                setattr(TS, key, constants.get(key, value))
+            run = out / f"{name}_seed{seed}"
+            t0 = time.perf_counter()
+            train(args.data, run, split="trajectory", seed=seed, epochs=args.epochs, patience=args.patience,
+                  progress=False, **kwargs)
+            r = evaluate_run(run, report=False)
+            best = json.loads((run / "model.json").read_text())["training"]["best_epoch"]
+            row = {"name": name, "seed": seed, "mse_sum_mm2": r["mse_sum_mm2"],
+                   "by_condition": {c: m["mse_sum_mm2"] for c, m in r.get("by_condition", {}).items()},
+                   "coverage": r.get("coverage"), "best_epoch": best, "seconds": round(time.perf_counter() - t0, 1)}
+            rows.append(row)
+            print(f"seed {seed} {name:18s} {row['mse_sum_mm2']:8.1f} mm²  "
+                  + "  ".join(f"{c} {v:.1f}" for c, v in row["by_condition"].items()) + f"  best epoch {best}", flush=True)
     for key, value in defaults.items():
         setattr(TS, key, value)
-    print(json.dumps({"benchmark": "tipnet_training_variants", "data": str(args.data), "seed": args.seed,
-                      "rows": rows}))
+    ratios = {}
+    if "default" in names:
+        base = {r["seed"]: r["mse_sum_mm2"] for r in rows if r["name"] == "default"}
+        for name in names:
+            mine = {r["seed"]: r["mse_sum_mm2"] for r in rows if r["name"] == name}
+            ratios[name] = float(np.exp(np.mean([np.log(mine[k] / base[k]) for k in seeds])))
+            print(f"{name:18s} geometric-mean MSE ratio to default over seeds {seeds}: {ratios[name]:.2f}")
+    print(json.dumps({"benchmark": "tipnet_training_variants", "data": str(args.data), "seeds": seeds,
+                      "ratio_to_default": ratios, "rows": rows}))
     return 0
 
 

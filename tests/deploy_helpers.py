@@ -150,7 +150,7 @@ def make_tipnet_folder(run: Path, luma: np.ndarray, *, cameras: tuple[str, ...] 
     net.set_statistics(**stats)
     meta = {
         "architecture": "tipnet",
-        "arch": arch,
+        "arch": dict(net.options),  # every option, defaults included, as train_seq.fit records them
         "input": {"width": w, "height": h, "camera": cameras[0], "cameras": list(cameras), "format": "gray",
                   "resize": LUMA_NAME, "factor": 4},
         "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},

@@ -174,3 +174,13 @@ def test_udp_near_misses_are_errors_not_files(session, model, tmp_path, monkeypa
     assert line == (f"error: --out {out!r}: not a file name and not a UDP address; a UDP output is written "
                     f"udp://HOST:PORT (lower-case, two slashes)")
     assert list(tmp_path.iterdir()) == []  # no "udp:" folder, no file
+
+
+@pytest.mark.parametrize("option, message", [
+    (["--input-norm", "per-take"], "input_norm must be 'image' or 'dataset', got 'per-take'"),
+    (["--temporal", "lstm"], "temporal must be 'gru' or 'none', got 'lstm'"),
+])
+def test_train_with_an_unknown_architecture_option(tmp_path, option, message):
+    # the option is refused before the dataset is read: no dataset is needed to see it
+    assert fails(["train", tmp_path / "no-dataset", "--out", tmp_path / "run", *option]) == f"error: tipnet: {message}"
+    nothing_left(tmp_path)

@@ -115,3 +115,23 @@ def test_rotation_from_6d_is_a_rotation_and_recovers_a_known_one():
     eye = torch.eye(3).expand(50, 3, 3)
     torch.testing.assert_close(rand @ rand.transpose(1, 2), eye, atol=1e-5, rtol=0)
     assert torch.allclose(torch.linalg.det(rand), torch.ones(50), atol=1e-5)
+
+
+def test_per_image_input_standardisation_ignores_the_rooms_light_but_novelty_still_sees_it():
+    """input_norm="image": a take lit brighter and with more contrast gives the same estimate (the
+    network sees each image standardised on its own), yet its novelty rises (the novelty test
+    keeps each image's mean and spread); the dataset-standardised default changes its estimate."""
+    rng = np.random.default_rng(5)
+    x = torch.from_numpy(rng.random((1, 4, 2, 30, 40), dtype=np.float32) * 0.3 + 0.1)
+    brighter = x * 2.0 + 0.2  # gain and offset on every pixel, still within 0..1
+    servo = torch.full((1, 4), 30.0)
+    per_image, per_dataset = _net(input_norm="image"), _net()
+    assert per_image.novelty_size == per_image.features + 4  # mean and spread of both cameras
+    with torch.no_grad():
+        z = per_image.image_features(x.reshape(4, 2, 30, 40))
+        per_image.novelty_mean.copy_(z.mean(0))
+        per_image.novelty_scale.copy_(1.0 / (z.std(0) + 1e-3))
+        a, b = per_image(x, servo), per_image(brighter, servo)
+        torch.testing.assert_close(b.pos, a.pos, rtol=0, atol=1e-3)
+        assert float(b.novelty.min()) > 10 * float(a.novelty.max())
+        assert (per_dataset(brighter, servo).pos - per_dataset(x, servo).pos).abs().max() > 0.01

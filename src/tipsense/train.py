@@ -329,6 +329,12 @@ def train(
         raise TipsenseError(f"unknown split {split!r}; choose one of {', '.join(D.SPLITS)}")
     if epochs < 1 or batch_size < 1 or patience < 1:
         raise TipsenseError("--epochs, --batch-size and --patience must be at least 1")
+    if is_sequence(model) and not resume:
+        try:  # a bad architecture option is said in one line, before anything is read or written
+            build_model(model, cameras=len(cameras or ["cam0", "cam1"]), servo=bool(servo), temporal=temporal,
+                        orientation=bool(orientation), **dict(arch or {}))
+        except (ValueError, TypeError) as e:
+            raise TipsenseError(f"{model}: {e}") from None
     if resume and not out.is_dir():
         raise InputError(out, "--resume: no such run folder")
     if not resume and out.exists():

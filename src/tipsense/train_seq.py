@@ -308,7 +308,10 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         "input": {"width": seq.luma_size[0], "height": seq.luma_size[1], "camera": config["cameras"][0],
                   "cameras": list(config["cameras"]), "format": "gray", "resize": LUMA_NAME,
                   "factor": seq.info.get("luma_size", {}).get("factor")},
-        "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},
+        # the training frames' pixel statistics; with arch input_norm "image" (per_image) the network
+        # standardises each image on its own instead
+        "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]],
+                          "per_image": arch.get("input_norm") == "image"},
         "servo": {"used": bool(config["servo"]), "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
         "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": stats["target_mean"], "std": stats["target_std"],
                     "orientation": "rotation matrix from 6D (Gram-Schmidt)" if config["orientation"] else None},

@@ -25,6 +25,7 @@ def train(
     servo: bool = typer.Option(None, "--servo/--no-servo", help="tipnet: use the servo angle (default: when the dataset has a servo log); --no-servo trains the vision-only variant."),
     temporal: str = typer.Option("gru", help="tipnet: gru (the recent past, state carried frame to frame) or none (each frame alone)."),
     orientation: bool = typer.Option(True, "--orientation/--no-orientation", help="tipnet: also estimate the tip's rotation."),
+    input_norm: str = typer.Option("dataset", help="tipnet: dataset (standardise pixels with the training frames' statistics) or image (each image with its own mean and spread, for rigs whose lighting changes between takes)."),
     batch_size: int = typer.Option(None, help="Global batch size: frames for the seed's networks (default 32, split across ranks under torchrun), windows of 32 frames for tipnet (default 8)."),
     lr: float = typer.Option(None, help="Adam learning rate (default 1e-3 for the seed's networks, 3e-3 with cosine decay for tipnet)."),
     patience: int = typer.Option(8, help="Stop after this many epochs without a lower validation MSE (mm²)."),
@@ -41,7 +42,7 @@ def train(
                   seed=seed, camera=camera, batch_size=batch_size, lr=lr, patience=patience, resume=resume,
                   device=device, progress=sys.stderr.isatty(),
                   cameras=[c.strip() for c in cameras.split(",") if c.strip()], servo=servo, temporal=temporal,
-                  orientation=orientation)
+                  orientation=orientation, arch={"input_norm": input_norm})
     import os
 
     if int(os.environ.get("RANK", 0)) == 0:

@@ -8,6 +8,8 @@ texture it has. So TipNet
   an area filter (FFmpeg's swscale, 0.04 ms for 480x360 -> 120x90; see ``preprocess.luma_small``)
   instead of an antialiased colour resize to 224x224 (the seed's 0.3 ms resize alone cost as much
   as the whole of TipNet);
+- standardises the pixels with the training frames' statistics, or (``input_norm="image"``)
+  each image with its own mean and spread, for rigs whose lighting changes between takes;
 - runs a shared three-layer trunk over every camera (a learned 4x4 patch projection, then a
   stride-2 and a stride-1 3x3 convolution: 2.4 M multiply-adds per camera, a 15x11 map), then a
   spatial soft-argmax: K learned
@@ -59,6 +61,9 @@ def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
 # log-sigma is clamped: exp(-7) of a standard deviation is far below any error a camera makes, and
 # exp(4) ~ 55 standard deviations is "no idea"; outside that the NLL only destabilises training.
 LOG_SIGMA_RANGE = (-7.0, 4.0)
+# An image's standard deviation (on 0..1 pixels) below this is no pattern at all (a flat frame is
+# flagged corrupt by the checks); the floor keeps its standardisation finite.
+IMAGE_STD_FLOOR = 0.01
 NO_LIMIT = 1e30  # novelty_limit before calibration: no frame is unfamiliar (finite, for ONNX)
 
 
@@ -118,6 +123,7 @@ class TipNet(nn.Module):
         pool: int = 1,
         stem: str = "patch4",
         appearance: bool = True,
+        input_norm: str = "dataset",
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -126,13 +132,16 @@ class TipNet(nn.Module):
                         "orientation": bool(orientation), "widths": [int(w) for w in widths],
                         "strides": None if strides is None else [int(v) for v in strides],
                         "keypoints": int(keypoints), "hidden": int(hidden), "pool": int(pool), "stem": stem,
-                        "appearance": bool(appearance)}
+                        "appearance": bool(appearance), "input_norm": input_norm}
         if temporal not in ("gru", "none"):
             raise ValueError(f"temporal must be 'gru' or 'none', got {temporal!r}")
         if outputs != 3:
             raise ValueError("TipNet predicts x, y, z (and orientation separately)")
         self.cameras, self.use_servo, self.temporal, self.orientation = int(cameras), bool(servo), temporal, bool(orientation)
         self.hidden, self.pool = int(hidden), int(pool)
+        if input_norm not in ("image", "dataset"):
+            raise ValueError(f"input_norm must be 'image' or 'dataset', got {input_norm!r}")
+        self.input_norm = input_norm
         if stem not in ("conv", "patch4"):
             raise ValueError(f"stem must be 'conv' or 'patch4', got {stem!r}")
         layers, c_in = [], 1
@@ -154,6 +163,9 @@ class TipNet(nn.Module):
         self.appearance = bool(appearance)
         per_camera = 2 * keypoints + (c_in if self.appearance else 0)
         self.features = self.cameras * per_camera  # image features per frame, all cameras
+        # Novelty also watches each image's own mean and spread, which a per-image
+        # standardised input hides from the network (a much brighter room must still stand out).
+        self.novelty_size = self.features + (2 * self.cameras if input_norm == "image" else 0)
         # What a frame that must not be trusted contributes instead of its image features (learned).
         self.no_image = nn.Parameter(torch.zeros(self.features))
         self.embed = nn.Sequential(nn.Linear(self.features + int(self.use_servo), hidden), nn.ReLU(inplace=True))
@@ -172,8 +184,8 @@ class TipNet(nn.Module):
         # head: sigma in target standard deviations, and no frame unfamiliar.
         self.register_buffer("sigma_scale", torch.ones(3))  # mm per unit of exp(log-sigma), per axis
         self.register_buffer("sigma_rot_scale", torch.tensor(math.degrees(1.0)))  # degrees per unit
-        self.register_buffer("novelty_mean", torch.zeros(self.features))
-        self.register_buffer("novelty_scale", torch.ones(self.features))
+        self.register_buffer("novelty_mean", torch.zeros(self.novelty_size))
+        self.register_buffer("novelty_scale", torch.ones(self.novelty_size))
         self.register_buffer("novelty_limit", torch.tensor(NO_LIMIT))
 
     # -------------------------------------------------------------------------------- parts
@@ -190,26 +202,46 @@ class TipNet(nn.Module):
             self.sigma_scale.copy_(self.target_std)
 
     def image_features(self, x01: torch.Tensor) -> torch.Tensor:
-        """(N, cameras, H, W) grey in [0, 1] -> (N, features): keypoints + channel means per camera."""
+        """(N, cameras, H, W) grey in [0, 1] -> (N, novelty_size): keypoints + channel means per
+        camera (the first ``features``, what the network reads), then with ``input_norm="image"``
+        each camera's image mean and standard deviation (read by the novelty test only)."""
         n = x01.shape[0]
-        x = (x01.reshape(n * self.cameras, 1, *x01.shape[-2:]) - self.image_mean) / self.image_std
+        x = x01.reshape(n * self.cameras, 1, *x01.shape[-2:])
+        if self.input_norm == "image":
+            # Each image standardised on its own, for rigs whose lighting changes between takes (a
+            # dark room shows the base alone, lab lights the whole slit pattern). Measured over 3
+            # seeds on 3 mixed studies it is no better on the whole: 0.54x the MSE on the demo's
+            # study, 1.09x and 1.63x on two others (docs/models.md), so it is an option.
+            mean = x.mean(dim=(2, 3), keepdim=True)
+            std = (x - mean).pow(2).mean(dim=(2, 3), keepdim=True).sqrt()
+            x = (x - mean) / (std + IMAGE_STD_FLOOR)
+        else:
+            x = (x - self.image_mean) / self.image_std
         if self.pool > 1:
             x = F.avg_pool2d(x, self.pool)
         feat = self.trunk(x)
         parts = [self.keypoints(feat)] + ([feat.mean(dim=(2, 3))] if self.appearance else [])
-        per_cam = torch.cat(parts, dim=1)
-        return per_cam.reshape(n, -1)
+        z = torch.cat(parts, dim=1).reshape(n, -1)
+        if self.input_norm == "image":
+            z = torch.cat([z, torch.cat([mean, std], dim=1).reshape(n, -1)], dim=1)
+        return z
 
     def novelty(self, z: torch.Tensor) -> torch.Tensor:
-        """(N, features) -> (N,): mean squared standardised distance from the training features (~1
-        for frames like them)."""
-        return ((z - self.novelty_mean) * self.novelty_scale).pow(2).mean(dim=1)
+        """(N, novelty_size) -> (N,): mean squared standardised distance from the training features
+        (~1 for frames like them). With per-image input standardisation the images' own mean and
+        spread are scored apart and the larger score counts: averaged in with the network's many
+        features, a room twice as bright would not register."""
+        d2 = ((z - self.novelty_mean) * self.novelty_scale).pow(2)
+        if self.novelty_size == self.features:
+            return d2.mean(dim=1)
+        return torch.maximum(d2[:, :self.features].mean(dim=1), d2[:, self.features:].mean(dim=1))
 
     def embed_frames(self, z: torch.Tensor, servo_deg: torch.Tensor | None, used: torch.Tensor) -> torch.Tensor:
-        """Image features (N, features) + servo (N,) -> (N, hidden); frames not ``used`` (0/1, (N,))
-        contribute the learned no-image vector instead of their features."""
+        """Image features (N, novelty_size; the network reads the first ``features``) + servo (N,)
+        -> (N, hidden); frames not ``used`` (0/1, (N,)) contribute the learned no-image vector
+        instead of their features."""
         u = used.reshape(-1, 1).to(z.dtype)
-        z = u * z + (1 - u) * self.no_image
+        z = u * z[:, :self.features] + (1 - u) * self.no_image
         if self.use_servo:
             if servo_deg is None:
                 raise ValueError("this TipNet was trained with the servo angle; pass servo_deg")
