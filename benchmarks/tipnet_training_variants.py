@@ -36,6 +36,10 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "no-dropped-runs": ({}, {"DROP_WINDOW_SHARE": 0.0}),
     "no-appearance": ({"arch": {"appearance": False}}, {}),
     "image-norm": ({"arch": {"input_norm": "image"}}, {}),  # each image standardised on its own
+    "servo-swap": ({}, {"SERVO_SWAP_SHARE": 0.5}),
+    "passes-4": ({}, {"EPOCH_PASSES": 4}),
+    "servo-swap-passes-4": ({}, {"SERVO_SWAP_SHARE": 0.5, "EPOCH_PASSES": 4}),
+    "image-servo-swap-passes-4": ({"arch": {"input_norm": "image"}}, {"SERVO_SWAP_SHARE": 0.5, "EPOCH_PASSES": 4}),
     "jitter-0.4": ({"jitter": 0.4}, {}),
     "lr-1e-3": ({"lr": 1e-3}, {}),
 }
@@ -55,7 +59,8 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}")
     out = args.out or Path(tempfile.mkdtemp(prefix="tipnet_variants_"))
-    defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE")}
+    defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
+                                            "SERVO_SWAP_SHARE", "EPOCH_PASSES")}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

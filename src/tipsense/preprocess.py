@@ -64,7 +64,7 @@ def normalize(x: torch.Tensor, mean: list[float] | None, std: list[float] | None
 # ------------------------------------------------------------------------------ TipNet's input
 # TipNet reads grey: the luma plane the camera's H.264 stream already carries, reduced by an integer
 # factor with an area filter. FFmpeg's swscale does both in one SIMD pass straight from the
-# decoder's YUV frame (about 0.04 ms for 480x360 -> 120x90 on one core, against 0.3 ms for the
+# decoder's YUV frame (0.08-0.12 ms for 480x360 -> 120x90 on one core, against 0.3 ms for the
 # antialiased colour resize to 224x224). A numpy frame goes through the same swscale path (RGB is
 # converted to luma there first, which costs more: hand the estimator the decoder's frames).
 LUMA_NAME = "swscale-area-gray"

@@ -44,6 +44,13 @@ _STATS_MAX_FRAMES = 4096
 # and the servo angle, and its sigma learns how much worse that is.
 DROP_WINDOW_SHARE = 0.5
 NLL_WEIGHT = 1.0
+# Under load the servo angle lies (a finger stopped by an object while its servo keeps turning).
+# In this share of windows the servo trace is another window's, unrelated to the images, so that
+# the network learns to check the angle against the camera rather than trust it (0: off).
+SERVO_SWAP_SHARE = 0.0
+# How many times per epoch the windows cover each training frame (a vision path needs more steps
+# than the servo shortcut it would otherwise settle for).
+EPOCH_PASSES = 1
 
 
 def _rotation_targets(quat: np.ndarray) -> np.ndarray:
@@ -177,7 +184,7 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
                     servo_noise: bool = True, progress=None, task=None) -> dict[str, float]:
     model.train()
     rng = np.random.default_rng([seed, epoch])
-    items = S.windows(batcher.takes, batcher.masks, WINDOW, BURN_IN, rng=rng)
+    items = [w for _ in range(EPOCH_PASSES) for w in S.windows(batcher.takes, batcher.masks, WINDOW, BURN_IN, rng=rng)]
     chunks = [items[i:i + batch_size] for i in range(0, len(items), batch_size)]
     if progress is not None:
         progress.reset(task, total=len(chunks))
@@ -194,6 +201,12 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
             gain = torch.from_numpy(rng.normal(1.0, SERVO_GAIN_SD, (b, 1)).astype(np.float32))
             offset = torch.from_numpy(rng.normal(0.0, SERVO_OFFSET_SD_DEG, (b, 1)).astype(np.float32))
             servo = servo * gain.to(servo.device) + offset.to(servo.device)
+        if servo is not None and SERVO_SWAP_SHARE > 0 and servo.shape[0] > 1:
+            swap = np.flatnonzero(rng.random(servo.shape[0]) < SERVO_SWAP_SHARE)
+            if len(swap):
+                other = (swap + rng.integers(1, servo.shape[0], size=len(swap))) % servo.shape[0]  # never itself
+                servo = servo.clone()
+                servo[torch.from_numpy(swap)] = servo[torch.from_numpy(other)]
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
         loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd)

@@ -5,7 +5,7 @@ image as the finger bends: the answer is *where* the bright base sits in the ima
 texture it has. So TipNet
 
 - reads a small grey image per camera: the decoder's luma plane reduced by an integer factor with
-  an area filter (FFmpeg's swscale, 0.04 ms for 480x360 -> 120x90; see ``preprocess.luma_small``)
+  an area filter (FFmpeg's swscale, 0.08-0.12 ms for 480x360 -> 120x90; see ``preprocess.luma_small``)
   instead of an antialiased colour resize to 224x224 (the seed's 0.3 ms resize alone cost as much
   as the whole of TipNet);
 - standardises the pixels with the training frames' statistics, or (``input_norm="image"``)
