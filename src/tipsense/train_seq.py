@@ -46,10 +46,11 @@ DROP_WINDOW_SHARE = 0.5
 NLL_WEIGHT = 1.0
 # Under load the servo angle lies (a finger stopped by an object while its servo keeps turning).
 # In this share of windows the servo trace is another window's, unrelated to the images, so that
-# the network learns to check the angle against the camera rather than trust it (0: off).
+# the network learns to check the angle against the camera rather than trust it. Off: with 4
+# passes it did worse on the demo's study (233 against 162.6 mm²; docs/models.md).
 SERVO_SWAP_SHARE = 0.0
 # How many times per epoch the windows cover each training frame (a vision path needs more steps
-# than the servo shortcut it would otherwise settle for).
+# than the servo shortcut it would otherwise settle for; alone, 4 passes leaned on the servo harder).
 EPOCH_PASSES = 1
 
 
