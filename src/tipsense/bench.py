@@ -203,7 +203,7 @@ def _random_sequence_model(name: str, folder: Path, clip: Path) -> Path:
     run.mkdir(parents=True, exist_ok=True)
     meta = {
         "architecture": name,
-        "arch": {"cameras": len(cameras), "servo": True, "temporal": model.temporal, "orientation": model.orientation},
+        "arch": dict(model.options),  # every option, defaults included, as train records them
         "input": {"width": size[0], "height": size[1], "camera": cameras[0], "cameras": cameras, "format": "gray",
                   "resize": LUMA_NAME, "factor": LUMA_FACTOR},
         "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},
