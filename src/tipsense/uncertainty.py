@@ -174,7 +174,9 @@ def fit_novelty(model, seq, takes, masks, device, checks) -> np.ndarray:
     with torch.no_grad():
         model.novelty_mean.copy_(torch.from_numpy(mean.astype(np.float32)))
         model.novelty_scale.copy_(torch.from_numpy(scale.astype(np.float32)))
-    return (((z - mean) * scale) ** 2).mean(1)
+        # the model's own novelty (with per-image input standardisation it scores the images' mean
+        # and spread apart), so the limit is set on the number the graph compares with it
+        return model.novelty(torch.from_numpy(z.astype(np.float32)).to(model.novelty_mean.device)).cpu().numpy()
 
 
 def _set_limit(model, limit: float) -> None:
