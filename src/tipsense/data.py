@@ -209,20 +209,27 @@ def split_rows(ds: Dataset, split: dict[str, Any], part: str) -> np.ndarray:
 
 
 def channel_stats(ds: Dataset, rows: np.ndarray, *, chunk: int = 256) -> tuple[list[float], list[float]]:
-    """Per-channel mean and std of pixels/255 over ``rows`` (the training split)."""
+    """Per-channel mean and std of pixels/255 over ``rows`` (the training split).
+
+    From each channel's histogram of its 256 grey levels: integer counts, so the sums are exact
+    and the order of the chunks cannot change them. torch's bincount reads the uint8 pixels as
+    they are (numpy's first widens them to int64); this step had cost more than a training epoch
+    of the seed's network on the demo's study (6 s for 2200 frames, now under 1 s).
+    """
+    import torch
+
     rows = np.asarray(rows)
     if len(rows) > _STATS_MAX_FRAMES:
         rows = rows[np.linspace(0, len(rows) - 1, _STATS_MAX_FRAMES).round().astype(int)]
-    s = np.zeros(3)
-    ss = np.zeros(3)
-    n = 0
+    counts = np.zeros((3, 256), dtype=np.int64)
     for i in range(0, len(rows), chunk):
-        px = ds.read_images(rows[i:i + chunk]).reshape(-1, 3).astype(np.float64) / 255.0
-        s += px.sum(0)
-        ss += np.square(px).sum(0)
-        n += len(px)
-    mean = s / n
-    std = np.sqrt(np.maximum(ss / n - mean**2, 0.0))
+        px = torch.from_numpy(np.ascontiguousarray(ds.read_images(rows[i:i + chunk]))).reshape(-1, 3)
+        for c in range(3):
+            counts[c] += torch.bincount(px[:, c].contiguous(), minlength=256).numpy()
+    level = np.arange(256, dtype=np.float64) / 255.0
+    n = counts.sum(axis=1)
+    mean = counts @ level / n
+    std = np.sqrt(np.maximum(counts @ np.square(level) / n - mean**2, 0.0))
     std = np.where(std < 1e-6, 1.0, std)  # a constant channel: leave it unscaled rather than divide by 0
     return mean.tolist(), std.tolist()
 
