@@ -496,6 +496,13 @@ REFINE_MIN_DT_S = 0.3
 # to do with the images. Smoothed samples carry correlated noise, and the term no longer depends
 # on the phase. The kernel is symmetric, so it shifts nothing in time.
 REFINE_SMOOTH_SAMPLES = 2.0
+# The residual is a trimmed sum (least trimmed squares): at each candidate offset the worst 30 % of
+# the frames are left out. Frames of a pose the take visits once (a push, a contact's peak) have
+# no true look-alike; their nearest neighbours stand for other poses, and their large errors
+# steered the whole sum. On 50 simulated takes (the demo's study, two 15-take mixes, and the
+# demo's study with a sync sweep) the plain sum gave |error| <= 2 ms on 24 and a worst take of
+# 18.8 ms, the trimmed one 32 and 8.9 ms (rms 5.1 -> 3.0 ms).
+REFINE_TRIM = 0.3
 
 
 def _smooth_runs(t: np.ndarray, p: np.ndarray, tracked: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -528,7 +535,8 @@ def refine_offset(
     way); a wrong offset pairs every image with a pose shifted along its own velocity, which
     makes look-alike frames disagree. The residual is the leave-one-out nearest-neighbour
     prediction error of the tip position (interpolated at each frame's mocap time), summed over
-    cameras. It assumes nothing about how the image depends on pose, only that it does.
+    the frames of both cameras but the worst REFINE_TRIM of them at each offset. It assumes
+    nothing about how the image depends on pose, only that it does.
     Returns None when too few usable frames.
     """
     from scipy.spatial import cKDTree
@@ -536,7 +544,7 @@ def refine_offset(
     grid = offset0 + np.arange(-window_s, window_s + step_s / 2, step_s)
     tracked = np.all(np.isfinite(tip_pos), axis=1)
     mt, tp = _smooth_runs(mocap_t, tip_pos, tracked, REFINE_SMOOTH_SAMPLES)  # once (hot loop below)
-    total = np.zeros(grid.size)
+    per_frame = []  # (grid, frames) squared errors of each camera's usable frames
     used = 0
     for th, f in zip(frame_t_host, features):
         # Only frames whose mocap samples are tracked over the whole search window, so every
@@ -555,12 +563,19 @@ def refine_offset(
         if rows.sum() < 30:
             continue
         nb_idx = nb[rows][pick[rows]].reshape(-1, REFINE_K)
+        err = np.empty((grid.size, int(rows.sum())))
         for g, o in enumerate(grid):
             tm = th_ok - o
             p = np.stack([np.interp(tm, mt, tp[:, c]) for c in range(3)], axis=1)
-            total[g] += float(np.sum((p[rows] - p[nb_idx].mean(axis=1)) ** 2))
+            err[g] = np.sum((p[rows] - p[nb_idx].mean(axis=1)) ** 2, axis=1)
+        per_frame.append(err)
         used += int(rows.sum())
-    if used == 0 or total.max() <= 0:
+    if used == 0:
+        return None
+    err = np.concatenate(per_frame, axis=1)
+    keep = max(1, int(round(err.shape[1] * (1.0 - REFINE_TRIM))))
+    total = np.partition(err, keep - 1, axis=1)[:, :keep].sum(axis=1)
+    if total.max() <= 0:
         return None
     g = int(np.argmin(total))
     best = float(grid[g])
