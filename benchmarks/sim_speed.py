@@ -24,21 +24,24 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
     torch.set_num_threads(1)
     from tipsense.io.videowrite import VideoWriter
     from tipsense.sim.kinematics import draw_build
-    from tipsense.sim.renderer import CameraRenderer, Look, view_from_strains
+    from tipsense.sim.renderer import CameraRenderer, Look, view_from_strains, view_grid
     from tipsense.sim.shape import rest_strains, solve_statics
 
     build = draw_build(np.random.default_rng(0), "A")
-    t0 = time.perf_counter()
-    ren = CameraRenderer(build, "cam0", size, Look(ambient=0.4), seed=0)
-    cold_s = time.perf_counter() - t0  # traces the build's grid of shapes (cached for its later takes)
-    t0 = time.perf_counter()
-    CameraRenderer(build, "cam1", size, Look(ambient=0.7, wear=0.5, marker=False), seed=1)
-    setup_s = time.perf_counter() - t0  # what every later take of this build costs per camera
     # a loaded take: the servo sweeps while pushes across and in the bending plane come and go
     bends = 35 + 30 * np.sin(np.linspace(0, 6 * np.pi, n_frames))
     push = np.stack([1.5 * np.sin(np.linspace(0, 9, n_frames)), 1.2 * np.cos(np.linspace(0, 7, n_frames)),
                      np.zeros(n_frames)], 1)
     views = view_from_strains(solve_statics(rest_strains(bends, build), push, build), build)
+    # the renderer is told the take's views, as the recorder does: its set-up traces the build's grid
+    # nodes they need (the first take of a build traces them; a later one finds them cached)
+    t0 = time.perf_counter()
+    ren = CameraRenderer(build, "cam0", size, Look(ambient=0.4), seed=0, views=views)
+    cold_s = time.perf_counter() - t0
+    nodes = int(ren._grid.traced.sum())
+    t0 = time.perf_counter()
+    CameraRenderer(build, "cam1", size, Look(ambient=0.7, wear=0.5, marker=False), seed=1, views=views)
+    setup_s = time.perf_counter() - t0  # what every later take of this build costs per camera
     with tempfile.TemporaryDirectory() as tmp:
         frame = ren.render(views[0], 40.0)
         t0 = time.perf_counter()
@@ -57,7 +60,14 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
         fps = n_frames / (time.perf_counter() - t0)
         # CPU time of this process: on a machine shared with other jobs, wall time counts their turns too
         fps_cpu = n_frames / (time.process_time() - c0)
-    print(f"renderer setup, first take of a build (traces its grid of shapes): {cold_s:.2f} s")
+    # a take that visits every node of a build's grid (or a caller that wants them all) traces all of them
+    other = draw_build(np.random.default_rng(1), "B")
+    t0 = time.perf_counter()
+    view_grid(other, *size)
+    grid_s = time.perf_counter() - t0
+    n_all = ren._grid.traced.size
+    print(f"renderer setup, first take of a build (traces the {nodes} of {n_all} grid nodes the take needs): {cold_s:.2f} s")
+    print(f"tracing all {n_all} nodes of a build's grid: {grid_s:.2f} s")
     print(f"renderer setup, each later take of that build, per camera (texture atlas): {setup_s:.2f} s")
     print(f"encode only (baseline): {enc_fps:.1f} frames/s")
     print(f"render only: {render_fps:.1f} frames/s")
@@ -67,7 +77,8 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
     out = {"benchmark": "sim_speed", "width": size[0], "height": size[1], "frames": n_frames,
            "fps_render_encode": round(fps, 1), "fps_render_encode_cpu_time": round(fps_cpu, 1), "fps_render": round(render_fps, 1),
            "fps_encode_baseline": round(enc_fps, 1), "ratio_vs_encode": round(fps / enc_fps, 3),
-           "setup_s": round(setup_s, 2), "setup_first_take_of_build_s": round(cold_s, 2), "target_fps": 150}
+           "setup_s": round(setup_s, 2), "setup_first_take_of_build_s": round(cold_s, 2),
+           "grid_nodes_traced_first_take": nodes, "trace_whole_grid_s": round(grid_s, 2), "target_fps": 150}
     print(json.dumps(out))
     return out
 

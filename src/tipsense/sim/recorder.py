@@ -135,7 +135,7 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
         view = view_from_strains(strains, build)
         overlap = np.clip(np.minimum(t + e, plan.flash_off_s) - np.maximum(t, plan.flash_on_s), 0, None) / e
         flick = flicker_factor(t, look)
-        renderer = CameraRenderer(build, cam, size, look, seed=int(rng.integers(2**31)))
+        renderer = CameraRenderer(build, cam, size, look, seed=int(rng.integers(2**31)), views=view)
         with VideoWriter(folder / f"{cam}.mp4", size[0], size[1], FPS) as vw:
             for k in range(len(t)):
                 vw.write(renderer.render(view[k], sv[k], flicker=flick[k], flash=overlap[k]), t[k])

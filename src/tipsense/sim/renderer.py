@@ -2,9 +2,10 @@
 
 Geometry: rays are sphere-traced once per build (cached) inside the tube bent as two constant
 curvature segments, at a sixth of the output resolution, on a grid of (outer, inner) segment
-bends in one plane, over a square that covers the image turned any way. Each traced ray keeps
-where it lands on the unrolled tube (material coordinate along the tube, negative on the base,
-and the angle around it) and how much LED light reaches it there.
+bends in one plane, over a square that covers the image turned any way; a grid node is traced
+when a take first needs it (``ViewGrid``). Each traced ray keeps where it lands on the unrolled
+tube (material coordinate along the tube, negative on the base, and the angle around it) and how
+much LED light reaches it there.
 
 Per frame the view is built from the actual shape (see ``view_from_strains``): the four grid
 nodes around its two segment bends are blended, which moves the landing points continuously
@@ -118,11 +119,102 @@ def _camera_rays(px: np.ndarray, py: np.ndarray, f: float, build: Build) -> np.n
     return d.reshape(-1, 3) @ (ry @ rx).T
 
 
-def _rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotations about unit ``axis`` (3,) by ``angle`` (N,)."""
+def _stack3(cols) -> np.ndarray:
+    """(N, 3) C-ordered array of three (N,) columns."""
+    out = np.empty((len(cols[0]), 3))
+    for k in range(3):
+        out[:, k] = cols[k]
+    return out
+
+
+def _rodrigues(axis: np.ndarray, angle: np.ndarray, sin=None, cos=None) -> np.ndarray:
+    """(N, 3, 3) rotations about unit ``axis`` (3,) by ``angle`` (N,), or by the angles whose sines and
+    cosines are given (computed already)."""
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    a = np.asarray(angle, float)[:, None, None]
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
+    if sin is None:
+        a = np.asarray(angle, float)
+        sin, cos = np.sin(a), np.cos(a)
+    KK, omc = K @ K, 1 - cos
+    out = np.empty((len(sin), 3, 3))
+    for i in range(3):  # entry by entry (whole columns), the arithmetic of eye + sin K + (1 - cos) K^2
+        for j in range(3):
+            out[:, i, j] = (float(i == j) + sin * K[i, j]) + omc * KK[i, j]
+    return out
+
+
+HIT_MM = 2e-3  # a ray has landed once it is this close to the wall or the base
+MAX_STEPS = 100  # sphere-tracing steps; a ray still going after them stops where it is
+SOLO_STEPS = 15  # steps each tube takes on its own; its slow rays then march with the other tubes'
+POOL_CHUNK = 32768  # pooled rays marched together (their per-ray geometry stays in cache)
+# the tracer's scalars of a segment (see _Centreline.trace_segs): all of them, or those left when the
+# centre line lies in the x-z plane
+_KEYS = {(False, True): ("cx", "cy", "cz", "ax", "ay", "az", "w0x", "w0y", "w0z", "w1x", "w1y", "w1z",
+                         "px", "py", "pz", "ex", "ey", "ez", "inv_k"),
+         (False, False): ("tx", "ty", "tz", "px", "py", "pz", "len"),
+         (True, True): ("cx", "cz", "w0x", "w0z", "w1x", "w1z", "px", "pz", "ex", "ez", "inv_k"),
+         (True, False): ("tx", "tz", "px", "pz", "len")}
+
+
+def _distance(segs, qx, qy, qz) -> np.ndarray:
+    """Distance from points (component arrays) to the centre line of segments ``segs``: the hot loop of
+    the tracer, so written out per component with no frames computed. A segment's scalars are either
+    one tube's (floats) or one per point (rows of pooled tubes): the same arithmetic."""
+    best, end_d2 = None, None
+    for s in segs:
+        if s["arc"]:
+            rx, ry, rz = qx - s["cx"], qy - s["cy"], qz - s["cz"]
+            rb = rx * s["ax"] + ry * s["ay"] + rz * s["az"]
+            px, py, pz = rx - rb * s["ax"], ry - rb * s["ay"], rz - rb * s["az"]
+            # inside the arc's wedge: past the start and end radii
+            inside = (((px * s["w0x"] + py * s["w0y"] + pz * s["w0z"]) >= 0)
+                      & ((px * s["w1x"] + py * s["w1y"] + pz * s["w1z"]) >= 0))
+            # an arc's start is the previous arc's end: the same point, the same squared distance
+            d0 = (qx - s["px"]) ** 2 + (qy - s["py"]) ** 2 + (qz - s["pz"]) ** 2 if end_d2 is None else end_d2
+            d1 = end_d2 = (qx - s["ex"]) ** 2 + (qy - s["ey"]) ** 2 + (qz - s["ez"]) ** 2
+            d = np.sqrt(np.minimum(d0, d1))
+            # hypot is the slowest call here (libm, not SIMD): only the points in the wedge take it
+            ins = np.flatnonzero(inside)
+            sx, sy, sz, inv_k = px[ins], py[ins], pz[ins], _at(s["inv_k"], ins)
+            d[ins] = np.hypot(np.sqrt(sx * sx + sy * sy + sz * sz) - inv_k, rb[ins])
+        else:
+            rx, ry, rz = qx - s["px"], qy - s["py"], qz - s["pz"]
+            sl = np.clip(rx * s["tx"] + ry * s["ty"] + rz * s["tz"], 0.0, s["len"])
+            d = np.sqrt((rx - sl * s["tx"]) ** 2 + (ry - sl * s["ty"]) ** 2 + (rz - sl * s["tz"]) ** 2)
+            end_d2 = None
+        best = d if best is None else np.minimum(best, d)
+    return best
+
+
+def _distance_plane(segs, qx, qy, qz) -> np.ndarray:
+    """``_distance`` for a centre line in the x-z plane (the grid's shapes). There every y component of
+    the centre line and its frames is exactly 0 and an arc's binormal exactly (0, +-1, 0), so the terms
+    they multiply are exact zeros, and dropping them leaves ``_distance``'s result bit for bit (x + 0
+    is x, (y - 0)^2 is y^2, hypot ignores the sign of rb = +-y; a zero's sign is only squared or
+    compared with >= 0). About half the arithmetic of the general case."""
+    qy2 = qy * qy
+    best, end_d2 = None, None
+    for s in segs:
+        if s["arc"]:
+            rx, rz = qx - s["cx"], qz - s["cz"]
+            inside = ((rx * s["w0x"] + rz * s["w0z"]) >= 0) & ((rx * s["w1x"] + rz * s["w1z"]) >= 0)
+            d0 = ((qx - s["px"]) ** 2 + qy2) + (qz - s["pz"]) ** 2 if end_d2 is None else end_d2
+            d1 = end_d2 = ((qx - s["ex"]) ** 2 + qy2) + (qz - s["ez"]) ** 2
+            d = np.sqrt(np.minimum(d0, d1))
+            ins = np.flatnonzero(inside)
+            sx, sz = rx[ins], rz[ins]
+            d[ins] = np.hypot(np.sqrt(sx * sx + sz * sz) - _at(s["inv_k"], ins), qy[ins])
+        else:
+            rx, rz = qx - s["px"], qz - s["pz"]
+            sl = np.clip(rx * s["tx"] + rz * s["tz"], 0.0, s["len"])
+            d = np.sqrt(((rx - sl * s["tx"]) ** 2 + qy2) + (rz - sl * s["tz"]) ** 2)
+            end_d2 = None
+        best = d if best is None else np.minimum(best, d)
+    return best
+
+
+def _at(x, idx):
+    """A segment scalar at some points: a tube's float as it is, a pooled row taken there."""
+    return x if np.ndim(x) == 0 else x[idx]
 
 
 class _Centreline:
@@ -154,63 +246,83 @@ class _Centreline:
             self.segs.append(seg)
             R, p, s0 = Rend, pend, s0 + li
         self.top_R, self.top_p = R, p
+        # what the tracer reads, as floats (see _KEYS): an arc's centre, binormal, wedge normals, start,
+        # end and radius; a straight segment's tangent, start and length
+        self.trace_segs = []
+        for seg in self.segs:
+            arc = seg["kappa"] > 1e-7
+            vec = {"c": "c", "a": "axis", "w0": "w0", "w1": "w1", "p": "p", "e": "end"} if arc else \
+                {"t": None, "p": "p"}
+            s = {"arc": arc, "len": float(seg["len"])}
+            for short, key in vec.items():
+                v = seg["R"][:, 2] if key is None else seg[key]
+                s.update({short + "xyz"[i]: float(v[i]) for i in range(3)})
+            if arc:
+                s["inv_k"] = 1 / seg["kappa"]
+            self.trace_segs.append(s)
+        # in the x-z plane (every grid shape): the y components are exact zeros and each binormal is
+        # exactly (0, +-1, 0), which is what _distance_plane relies on; checked, not assumed
+        zeros = {True: ("cy", "ax", "az", "w0y", "w1y", "py", "ey"), False: ("ty", "py")}
+        self.planar = all(s[k] == 0 for s in self.trace_segs for k in zeros[s["arc"]]) and \
+            all(abs(s["ay"]) == 1 for s in self.trace_segs if s["arc"])
+        self.kinds = (self.planar,) + tuple(s["arc"] for s in self.trace_segs)  # shapes that pool together
 
     def distance(self, qx, qy, qz) -> np.ndarray:
-        """Distance from points (component arrays) to the centre line: the hot loop of the tracer, so
-        written out per component with no frames computed."""
-        best = None
-        for seg in self.segs:
-            if seg["kappa"] > 1e-7:
-                c, ax = seg["c"], seg["axis"]
-                rx, ry, rz = qx - c[0], qy - c[1], qz - c[2]
-                rb = rx * ax[0] + ry * ax[1] + rz * ax[2]
-                px, py, pz = rx - rb * ax[0], ry - rb * ax[1], rz - rb * ax[2]
-                w0, w1 = seg["w0"], seg["w1"]  # inside the arc's wedge: past the start and end radii
-                inside = ((px * w0[0] + py * w0[1] + pz * w0[2]) >= 0) & ((px * w1[0] + py * w1[1] + pz * w1[2]) >= 0)
-                d_arc = np.hypot(np.sqrt(px * px + py * py + pz * pz) - 1 / seg["kappa"], rb)
-                p0, p1 = seg["p"], seg["end"]
-                d0 = (qx - p0[0]) ** 2 + (qy - p0[1]) ** 2 + (qz - p0[2]) ** 2
-                d1 = (qx - p1[0]) ** 2 + (qy - p1[1]) ** 2 + (qz - p1[2]) ** 2
-                d = np.where(inside, d_arc, np.sqrt(np.minimum(d0, d1)))
-            else:
-                t, p0 = seg["R"][:, 2], seg["p"]
-                rx, ry, rz = qx - p0[0], qy - p0[1], qz - p0[2]
-                sl = np.clip(rx * t[0] + ry * t[1] + rz * t[2], 0.0, seg["len"])
-                d = np.sqrt((rx - sl * t[0]) ** 2 + (ry - sl * t[1]) ** 2 + (rz - sl * t[2]) ** 2)
-            best = d if best is None else np.minimum(best, d)
-        return best
+        """Distance from points (component arrays) to the centre line."""
+        return (_distance_plane if self.planar else _distance)(self.trace_segs, qx, qy, qz)
+
+    def columns(self) -> np.ndarray:
+        """The tracer's scalars as one column, in the rows ``_seg_rows`` reads back (for pooling)."""
+        return np.array([s[k] for s in self.trace_segs for k in _KEYS[self.planar, s["arc"]]])
 
     def closest(self, q: np.ndarray):
         """Distance to the centre line, the material coordinate v (mm of unstretched tube) and the frame
-        axes x, y (N, 3) at the closest point, for points q (N, 3)."""
-        best = None
+        axes x, y (N, 3) at the closest point, for points q (N, 3).
+
+        Written per component: numpy's (N, 3) broadcasts run an inner loop of 3 and cost several times
+        the same arithmetic on whole columns. The dot products stay BLAS calls on (N, 3) arrays, as
+        they were (a hand-written sum rounds differently)."""
+        n, cand = len(q), []
+        qc = [q[:, k] for k in range(3)]
         for i, seg in enumerate(self.segs):
             R = seg["R"]
             if seg["kappa"] > 1e-7:
-                kap = seg["kappa"]
-                r = q - seg["c"]
-                rb = r @ seg["axis"]
-                rp = r - rb[:, None] * seg["axis"]
+                kap, c, ax = seg["kappa"], seg["c"], seg["axis"]
+                r = _stack3([qc[k] - c[k] for k in range(3)])
+                rb = r @ ax
+                rp = _stack3([r[:, k] - rb * ax[k] for k in range(3)])
                 phi = np.arctan2(rp @ R[:, 2], rp @ seg["u0"])
                 phi_c = np.clip(phi, 0.0, kap * seg["len"])
                 far = (phi < 0) & (phi < -(2 * np.pi - kap * seg["len"]) / 2)  # nearer the end across the gap
                 phi_c = np.where(far, kap * seg["len"], phi_c)
-                pt = seg["c"] + (np.cos(phi_c)[:, None] * seg["u0"] + np.sin(phi_c)[:, None] * R[:, 2]) / kap
-                Rot = _rodrigues(seg["axis"], phi_c) @ R
+                cos, sin = np.cos(phi_c), np.sin(phi_c)
+                pt = [c[k] + (cos * seg["u0"][k] + sin * R[k, 2]) / kap for k in range(3)]
                 s_loc = phi_c / kap
             else:
-                s_loc = np.clip((q - seg["p"]) @ R[:, 2], 0.0, seg["len"])
-                pt = seg["p"] + s_loc[:, None] * R[:, 2]
-                Rot = np.broadcast_to(R, (len(q), 3, 3))
-            d = np.linalg.norm(q - pt, axis=1)
+                s_loc = np.clip(_stack3([qc[k] - seg["p"][k] for k in range(3)]) @ R[:, 2], 0.0, seg["len"])
+                pt = [seg["p"][k] + s_loc * R[k, 2] for k in range(3)]
+                cos = sin = None
+            dq = [qc[k] - pt[k] for k in range(3)]
+            d = np.sqrt(dq[0] * dq[0] + dq[1] * dq[1] + dq[2] * dq[2])  # np.linalg.norm's sum, in its order
             v = i * self.rest_len + s_loc / (seg["len"] / self.rest_len)
-            cand = (d, v, Rot[:, :, 0], Rot[:, :, 1], pt)
-            if best is None:
-                best = cand
-            else:
-                take = d < best[0]
-                best = tuple(np.where(take[:, None] if b.ndim == 2 else take, c, b) for b, c in zip(best, cand))
-        return best
+            cand.append((d, v, pt, cos, sin))
+        # the nearest segment of each point: a later one where it is strictly nearer
+        win, best = np.zeros(n, int), cand[0][0]
+        for i, (d, *_) in enumerate(cand[1:], 1):
+            take = d < best
+            win[take], best = i, np.where(take, d, best)
+        v, pt, ax, ay = np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        for i, (seg, (d, v_i, pt_i, cos, sin)) in enumerate(zip(self.segs, cand)):
+            at = np.flatnonzero(win == i)
+            v[at] = v_i[at]
+            for k in range(3):
+                pt[at, k] = pt_i[k][at]
+            if cos is None:
+                ax[at], ay[at] = seg["R"][:, 0], seg["R"][:, 1]
+            else:  # the frame only where this segment is the nearest (the matrices are most of the cost)
+                Rot = _rodrigues(seg["axis"], None, sin[at], cos[at]) @ seg["R"]
+                ax[at], ay[at] = Rot[:, :, 0], Rot[:, :, 1]
+        return best, v, ax, ay, pt
 
 
 def _camera_pose(cl: _Centreline, build: Build):
@@ -223,43 +335,115 @@ def _camera_pose(cl: _Centreline, build: Build):
     return np.stack([xc, yc, -T], axis=1), cl.top_p + ox * N + oy * Y
 
 
+def _seg_rows(kinds: tuple, G: np.ndarray) -> list:
+    """Segments for ``_distance`` (``kinds[0]``: ``_distance_plane``) whose scalars are rows of G, one
+    column per ray (``_Centreline.columns``)."""
+    segs, r = [], 0
+    for arc in kinds[1:]:
+        keys = _KEYS[kinds[0], arc]
+        segs.append({"arc": arc, **{k: G[r + i] for i, k in enumerate(keys)}})
+        r += len(keys)
+    return segs
+
+
+def _march(S: np.ndarray, ids: np.ndarray, geometry, r_in: float, steps: int, t_hit: np.ndarray):
+    """``steps`` sphere-tracing steps of the rays in S (rows: distance so far, direction x, y, z, then
+    whatever ``geometry(S)`` reads: it returns the camera position and the distance to the centre line
+    as a function). A ray that lands leaves its distance in t_hit[id]; returns S and the ids of the
+    rays still going."""
+    p0, dist = geometry(S)
+    for _ in range(steps):
+        ta = S[0]
+        qx, qy, qz = p0[0] + ta * S[1], p0[1] + ta * S[2], p0[2] + ta * S[3]
+        sdf = np.minimum(r_in - dist(qx, qy, qz), qz)
+        go = sdf > HIT_MM
+        if not go.all():
+            stop = np.flatnonzero(~go)
+            t_hit[ids[stop]] = ta[stop]
+            keep = np.flatnonzero(go)
+            S, ids, sdf = S[:, keep], ids[keep], sdf[keep]
+            p0, dist = geometry(S)
+        if not len(ids):
+            break
+        S[0] += sdf
+    return S, ids
+
+
+def _trace_t(cls: list, poses: list, rays_cam: np.ndarray, r_in: float) -> np.ndarray:
+    """(K, N) distances to where rays (N, 3) (camera frame) land in each of K tubes (centre lines and
+    camera poses): sphere tracing, ``MAX_STEPS`` steps at most.
+
+    Each tube takes its first steps alone, with its geometry as floats. The few slow (grazing) rays
+    left of all tubes then march together, with their tube's geometry one value per ray, so that the
+    long tail of steps costs a few hundred numpy calls in all instead of a few hundred per tube. A ray
+    sees the same arithmetic either way: the distances do not depend on the pooling."""
+    n = len(rays_cam)
+    t_hit = np.zeros(len(cls) * n)
+    pools: dict = {}
+    for k, (cl, (basis, p0)) in enumerate(zip(cls, poses)):
+        # every ray starts at the camera: the first step is one distance, the same for all of them
+        q0 = [np.array([c]) for c in p0]
+        sdf0 = float(np.minimum(r_in - cl.distance(*q0), q0[2])[0])
+        if not sdf0 > HIT_MM:
+            continue  # all land where they start (t_hit is 0)
+        S = np.empty((4, n))
+        S[0] = sdf0
+        S[1:] = (rays_cam @ basis.T).T
+        S, ids = _march(S, np.arange(k * n, (k + 1) * n), lambda S, p0=p0, cl=cl: (p0, cl.distance), r_in,
+                        SOLO_STEPS - 1, t_hit)
+        if len(ids):
+            geo = np.concatenate([p0, cl.columns()])
+            pools.setdefault(cl.kinds, []).append((S, ids, geo))
+    for kinds, parts in pools.items():
+        S = np.concatenate([np.concatenate([s, np.repeat(geo[:, None], s.shape[1], 1)]) for s, _, geo in parts], 1)
+        ids = np.concatenate([i for _, i, _ in parts])
+        dist = _distance_plane if kinds[0] else _distance
+
+        def geometry(S, dist=dist, kinds=kinds):  # rows 4-6: the camera position, then the segments
+            return S[4:7], functools.partial(dist, _seg_rows(kinds, S[7:]))
+
+        for a in range(0, len(ids), POOL_CHUNK):
+            S_c, ids_c = _march(S[:, a : a + POOL_CHUNK].copy(), ids[a : a + POOL_CHUNK], geometry, r_in,
+                                MAX_STEPS - SOLO_STEPS, t_hit)
+            t_hit[ids_c] = S_c[0]  # still going after the last step: they stop where they are
+    return t_hit.reshape(len(cls), n)
+
+
+def _fields(cl: "_Centreline", basis: np.ndarray, p0: np.ndarray, rays_cam: np.ndarray, t: np.ndarray,
+            r_in: float) -> np.ndarray:
+    """(5, N) fields (see ``trace_fields``) where rays (camera frame) land at distances t."""
+    d = rays_cam @ basis.T
+    q = _stack3([p0[k] + t * d[:, k] for k in range(3)])  # per column: see _Centreline.closest
+    dist, v, ax, ay, pt = cl.closest(q)
+    on_base = q[:, 2] < (r_in - dist) + 1e-3
+    rel = q - pt
+    alpha = np.arctan2(np.einsum("ij,ij->i", rel, ay), np.einsum("ij,ij->i", rel, ax))
+    base = np.flatnonzero(on_base)  # a few rays: their angle and radius on the base only
+    alpha[base] = np.arctan2(q[base, 1], q[base, 0])
+    v[base] = -(r_in - np.hypot(q[base, 0], q[base, 1]))
+    span = np.maximum(dist, 1e-9)
+    normal = _stack3([rel[:, k] / span for k in range(3)])
+    normal[base] = (0.0, 0.0, 1.0)
+    cos_inc = np.abs(np.einsum("ij,ij->i", normal, d))
+    light = (0.25 + 0.75 * cos_inc) / (1 + (t / LED_D0_MM) ** 2)
+    return np.stack([v, np.cos(alpha), np.sin(alpha), light, on_base.astype(float)])
+
+
+def _trace_shapes(shapes, build: Build, rays_cam: np.ndarray):
+    """(5, N) fields (see ``trace_fields``) for each (S, 3) shape, yielded in order."""
+    cls = [_Centreline(k, build) for k in shapes]
+    poses = [_camera_pose(cl, build) for cl in cls]
+    t = _trace_t(cls, poses, rays_cam, build.inner_radius_mm)
+    for k, (cl, (basis, p0)) in enumerate(zip(cls, poses)):
+        yield _fields(cl, basis, p0, rays_cam, t[k], build.inner_radius_mm)
+
+
 def trace_fields(strains: np.ndarray, build: Build, rays_cam: np.ndarray) -> np.ndarray:
     """Sphere-trace rays (camera frame) in the tube of the given (S, 3) shape: (5, N) fields
     v (material mm along the tube; on the base, minus the distance from the rim), cos and sin of the
     angle around the tube (0 toward the frame's +x, pi/2 toward +y; continuous onto the base), and
     the LED light reaching the hit point (incidence and distance falloff), and 1 where it is the base."""
-    cl = _Centreline(strains, build)
-    r_in = build.inner_radius_mm
-    basis, p0 = _camera_pose(cl, build)
-    d = rays_cam @ basis.T
-    t = np.zeros(len(d))
-    active = np.arange(len(d))
-    dx, dy, dz = d[:, 0].copy(), d[:, 1].copy(), d[:, 2].copy()
-    ta = t.copy()
-    for _ in range(100):  # sphere tracing; converged rays drop out of the active set
-        qx, qy, qz = p0[0] + ta * dx, p0[1] + ta * dy, p0[2] + ta * dz
-        sdf = np.minimum(r_in - cl.distance(qx, qy, qz), qz)
-        go = sdf > 2e-3
-        if not go.all():
-            t[active[~go]] = ta[~go]
-            active, ta, sdf = active[go], ta[go], sdf[go]
-            dx, dy, dz = dx[go], dy[go], dz[go]
-        if not len(active):
-            break
-        ta = ta + sdf
-    t[active] = ta
-    q = p0 + t[:, None] * d
-    dist, v, ax, ay, pt = cl.closest(q)
-    on_base = q[:, 2] < (r_in - dist) + 1e-3
-    rel = q - pt
-    alpha = np.arctan2(np.einsum("ij,ij->i", rel, ay), np.einsum("ij,ij->i", rel, ax))
-    base_alpha = np.arctan2(q[:, 1], q[:, 0])
-    alpha = np.where(on_base, base_alpha, alpha)
-    v = np.where(on_base, -(r_in - np.hypot(q[:, 0], q[:, 1])), v)
-    normal = np.where(on_base[:, None], np.array([0.0, 0.0, 1.0]), rel / np.maximum(dist, 1e-9)[:, None])
-    cos_inc = np.abs(np.einsum("ij,ij->i", normal, d))
-    light = (0.25 + 0.75 * cos_inc) / (1 + (t / LED_D0_MM) ** 2)
-    return np.stack([v, np.cos(alpha), np.sin(alpha), light, on_base.astype(float)])
+    return next(_trace_shapes([strains], build, rays_cam))
 
 
 def _divisor(width: int, height: int) -> int:
@@ -273,21 +457,59 @@ def _focal(width: int) -> float:
     return (width / 2) / np.radians(HFOV_DEG / 2)
 
 
-@functools.lru_cache(maxsize=8)
-def view_grid(build: Build, width: int, height: int) -> np.ndarray:
-    """(G, G, 5, D, D) float32 traced fields on the square that covers the image at any turn, for every
-    pair of (outer, inner) grid bends; shared by both cameras (their tubes bend alike)."""
-    f_div = _divisor(width, height)
-    side = int(np.ceil(np.hypot(width, height) / f_div)) + 2
-    c = (np.arange(side) + 0.5 - side / 2) * f_div
-    px, py = np.meshgrid(c, c)
-    rays = _camera_rays(px, py, _focal(width), build)
+def grid_nodes(th_out: float, th_in: float) -> list:
+    """The grid nodes a view of outer and inner bends (rad) blends: [(weight > 0, (i, j)), ...]."""
     g = np.radians(GRID_DEG)
-    out = np.empty((len(g), len(g), 5, side, side), np.float32)
-    for i, th_out in enumerate(g):
-        for j, th_in in enumerate(g):
-            out[i, j] = trace_fields(in_plane_strains(th_out, th_in, build), build, rays).reshape(5, side, side)
-    return out
+    fi = np.interp(th_out, g, np.arange(len(g)))
+    fj = np.interp(th_in, g, np.arange(len(g)))
+    i0, j0 = min(int(fi), len(g) - 2), min(int(fj), len(g) - 2)
+    wi, wj = fi - i0, fj - j0
+    return [(wk, ij) for wk, ij in zip([(1 - wi) * (1 - wj), (1 - wi) * wj, wi * (1 - wj), wi * wj],
+                                       [(i0, j0), (i0, j0 + 1), (i0 + 1, j0), (i0 + 1, j0 + 1)]) if wk > 0]
+
+
+class ViewGrid:
+    """Traced fields of one build's grid of (outer, inner) segment bends at one image size, on the
+    square that covers the image at any turn; shared by both cameras (their tubes bend alike).
+
+    A node is traced the first time something needs it (``need``): a take that stays in part of the
+    grid (a sweep without big loads visits a band of it) pays for that part only, and the nodes a
+    renderer is told about up front are traced together (see ``_trace_t``). A node's fields do not
+    depend on when, or with which other nodes, it was traced."""
+
+    def __init__(self, build: Build, width: int, height: int):
+        self.build = build
+        f_div = _divisor(width, height)
+        self.side = side = int(np.ceil(np.hypot(width, height) / f_div)) + 2
+        c = (np.arange(side) + 0.5 - side / 2) * f_div
+        px, py = np.meshgrid(c, c)
+        self.rays = _camera_rays(px, py, _focal(width), build)
+        n = len(GRID_DEG)
+        self.fields = np.zeros((n, n, 5, side, side), np.float32)  # (G, G, 5, D, D); zeros until traced
+        self.traced = np.zeros((n, n), bool)
+
+    def need(self, nodes) -> None:
+        """Trace the nodes (i, j) among ``nodes`` not traced yet, together."""
+        todo = sorted({(int(i), int(j)) for i, j in nodes if not self.traced[i, j]})
+        if not todo:
+            return
+        g = np.radians(GRID_DEG)
+        shapes = [in_plane_strains(g[i], g[j], self.build) for i, j in todo]
+        for (i, j), fields in zip(todo, _trace_shapes(shapes, self.build, self.rays)):
+            self.fields[i, j] = fields.reshape(5, self.side, self.side)
+            self.traced[i, j] = True
+
+
+@functools.lru_cache(maxsize=8)
+def _view_grid(build: Build, width: int, height: int) -> ViewGrid:
+    return ViewGrid(build, width, height)
+
+
+def view_grid(build: Build, width: int, height: int) -> np.ndarray:
+    """(G, G, 5, D, D) float32 traced fields of every node of the build's grid (see ``ViewGrid``)."""
+    grid = _view_grid(build, width, height)
+    grid.need(np.argwhere(~grid.traced))
+    return grid.fields
 
 
 # -------------------------------------------------------------------------------------- texture
@@ -348,17 +570,25 @@ def _wall_geometry(build: Build, cam: str, width: int):
     u = (a + build.pattern_phase) * r_in
     L = build.length_mm
     middle = (v > SOLID_END_MM) & (v < L - SOLID_END_MM)
-    strip = np.abs(np.angle(np.exp(1j * a))) * r_in < 3.0  # constraint strip on the inner side
+    # the strip depends on the angle alone: worked out per column
+    strip = np.broadcast_to(np.abs(np.angle(np.exp(1j * alpha))) * r_in < 3.0, v.shape)  # constraint strip on the inner side
     pu = 2 * np.pi * r_in / N_SLITS_AROUND
-    sd = _slit_distance(u, v, hand, r_in)
+    fade = np.clip((fw - SLIT_WIDTH_MM) / (2 * SLIT_WIDTH_MM), 0, 1)  # far away: the average, no moire
+    # the slits' distance field is the costly part: only rows that show slits need it (in the middle,
+    # not faded all the way to the average: there the openness times 1 - fade = 0 is exactly 0)
+    lattice = (rows > SOLID_END_MM) & (rows < L - SOLID_END_MM) & (fade[:, 0] < 1)
+    sd = np.zeros(v.shape)
+    sd[lattice] = _slit_distance(u[lattice], v[lattice], hand, r_in)
     slit = np.where(middle & ~strip, _smooth_mask(sd, fw), 0.0)
     coverage = (SLIT_LENGTH_MM * SLIT_WIDTH_MM) / (pu * ROW_PITCH_MM)
-    fade = np.clip((fw - SLIT_WIDTH_MM) / (2 * SLIT_WIDTH_MM), 0, 1)  # far away: the average, no moire
     slit = slit * (1 - fade) + np.where(middle & ~strip, coverage, 0.0) * fade
     hu = 2 * np.pi * r_in / 6  # solid ends: a few round holes
     for vc in (SOLID_END_MM / 2, L - SOLID_END_MM / 2):
-        hd = np.hypot(np.mod(u + hu / 2 * (vc > L / 2), hu) - hu / 2, v - vc) - 1.5
-        slit = np.maximum(slit, _smooth_mask(hd, fw))
+        # a hole's mask is exactly 0 where its distance is past half the footprint (at most 3 mm): only
+        # rows within its radius (1.5 mm) plus that, and a margin, are worked out
+        near = np.abs(rows - vc) < 1.5 + 3.0 + 0.5
+        hd = np.hypot(np.mod(u[near] + hu / 2 * (vc > L / 2), hu) - hu / 2, v[near] - vc) - 1.5
+        slit[near] = np.maximum(slit[near], _smooth_mask(hd, fw[near]))
     slit = np.where(v < 0, 0.0, slit)
     return rows, v, a, fw, slit
 
@@ -406,16 +636,19 @@ def material_atlas(build: Build, cam: str, width: int, look: Look):
         fv = rng.uniform(0.03, 0.15)
         dirt += np.cos(k * a + 2 * np.pi * fv * v + rng.uniform(0, 2 * np.pi))
     dirt = np.clip(dirt / 3, 0, 1) ** 2
+    # what depends on v alone or on the angle alone is worked out on one column or one row of the
+    # (R, C) grid and broadcast: the same numbers at a fraction of the cost
+    v1, a1, fw1 = v[:, :1], a[:1], fw[:, :1]
     albedo = 0.02 + 0.02 * look.wear + 0.05 * look.wear * dirt
-    albedo = albedo * (1 + 0.12 * np.cos(2 * np.pi * v / 0.5) * (1 - np.clip(fw / 0.4, 0, 1)))  # print layers
+    albedo = albedo * (1 + 0.12 * np.cos(2 * np.pi * v1 / 0.5) * (1 - np.clip(fw1 / 0.4, 0, 1)))  # print layers
     slit = slit * (1 - 0.45 * look.wear * (0.5 + dirt))  # dirt and debris clog the slits
-    near_tip = np.exp(-np.clip(build.length_mm - v, 0, None) / 10.0)
-    ripple = 1 + 0.35 * np.cos(6 * (a - 0.3)) * near_tip  # six LEDs around the lens
+    near_tip = np.exp(-np.clip(build.length_mm - v1, 0, None) / 10.0)
+    ripple = 1 + 0.35 * np.cos(6 * (a1 - 0.3)) * near_tip  # six LEDs around the lens
     wall = albedo * (1 - slit) * ripple
     leak = slit + 0.015 * (1 - slit)  # the thin resin glows a little in room light
-    r = np.maximum(build.inner_radius_mm + v, 0.0)
     base = v < 0
-    sock = _socket_albedo(r[base] * np.cos(a[base]), r[base] * np.sin(a[base]), cam, look)
+    r = np.maximum(build.inner_radius_mm + v[base], 0.0)
+    sock = _socket_albedo(r * np.cos(a[base]), r * np.sin(a[base]), cam, look)
     wall[base] = sock
     leak[base] = 0.01
     return rows, (wall + 1j * leak).astype(np.complex64)
@@ -463,10 +696,16 @@ def upsample(m: np.ndarray, f: int, angle: int | None = None, period: float = 2 
 class CameraRenderer:
     """Renders frames of one tip camera for one session (build, camera, size, look are fixed)."""
 
-    def __init__(self, build: Build, cam: str, size: tuple[int, int], look: Look, seed: int = 0):
+    def __init__(self, build: Build, cam: str, size: tuple[int, int], look: Look, seed: int = 0, views=None):
+        """``views`` (optional, (N, 5) as ``view_from_strains``): what the take will render, so that the
+        build's grid nodes it needs are traced here; any other node is traced when a frame first needs it."""
         self.build, self.cam, self.look = build, cam, look
         self.width, self.height = w, h = size
-        self.grid = view_grid(build, w, h)
+        self._grid = _view_grid(build, w, h)
+        if views is not None:  # the take's views: trace the grid nodes they blend now, together
+            self._grid.need({ij for v in np.asarray(views, float).reshape(-1, N_VIEW)
+                             for _, ij in grid_nodes(v[0], v[1])})
+        self.grid = self._grid.fields  # (G, G, 5, D, D), filled in as nodes are traced
         self.f_div = _divisor(w, h)
         self.lw, self.lh = w // self.f_div, h // self.f_div
         side = self.grid.shape[-1]
@@ -484,7 +723,14 @@ class CameraRenderer:
         rng = np.random.default_rng(seed)
         # the tone LUT takes every uint16: signal s sits at s + LUT_OFFSET, so negative noise and bright
         # flashes need no clipping pass (the LUT clamps at both ends)
-        self._noise = (rng.normal(0, look.noise, (12, 3, h * w)) * (4095 / 4) + LUT_OFFSET).astype(np.float32)
+        # drawn a plane at a time: the same stream as one (12, 3, h w) draw, in a small part of the memory
+        # (a fresh process pays for every new page of the temporaries)
+        self._noise = np.empty((12, 3, h * w), np.float32)
+        for k in range(len(self._noise)):
+            plane = rng.normal(0, look.noise, (3, h * w))
+            plane *= 4095 / 4
+            plane += LUT_OFFSET
+            self._noise[k] = plane
         self._rng = rng
         x = np.clip((np.arange(65536) - LUT_OFFSET) / 4095 * 4, 0, 4)
         y = 1 - np.exp(-x * TONE_GAIN)  # soft highlight roll-off, then the sRGB curve of the ISP
@@ -513,14 +759,9 @@ class CameraRenderer:
         # only the part of the traced square this turn looks at is blended
         bx, by = int(x0.min()), int(y0.min())
         bw, bh = int(x0.max()) + 2 - bx, int(y0.max()) + 2 - by
-        g = np.radians(GRID_DEG)
-        fi = np.interp(th_out, g, np.arange(len(g)))
-        fj = np.interp(th_in, g, np.arange(len(g)))
-        i0, j0 = min(int(fi), len(g) - 2), min(int(fj), len(g) - 2)
-        wi, wj = fi - i0, fj - j0
-        pairs = [(wk, self.grid[i, j, :, by : by + bh, bx : bx + bw])
-                 for wk, (i, j) in zip([(1 - wi) * (1 - wj), (1 - wi) * wj, wi * (1 - wj), wi * wj],
-                                       [(i0, j0), (i0, j0 + 1), (i0 + 1, j0), (i0 + 1, j0 + 1)]) if wk > 0]
+        nodes = grid_nodes(th_out, th_in)
+        self._grid.need([ij for _, ij in nodes])
+        pairs = [(wk, self.grid[i, j, :, by : by + bh, bx : bx + bw]) for wk, (i, j) in nodes]
         # a pixel shows the base where most of the weight says so (the edge moves smoothly between nodes);
         # its coordinates blend only the nodes that agree, so a base point never mixes with a wall point
         base = sum(np.float32(wk) * nd[4] for wk, nd in pairs) > 0.5
