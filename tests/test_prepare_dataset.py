@@ -67,21 +67,12 @@ def test_cache_is_exactly_resize_frame_of_decoded_frames(prepared, tiny_study):
             assert np.array_equal(images[ci], resize_frame(rgb, SIZE))
 
 
-# Known failure on today's twin (issue 9, "Sync to 2 ms", still open): take s001 of the tiny study
-# has a refinement residual that is still falling at its flash window's edge, so prepare keeps the
-# window's middle, 15 ms from the truth; its labels then miss by more than 0.2 mm RMS. strict: the
-# day the sync gets it right these tests pass and the marker must go.
-_SYNC_KNOWN_FAILURE = pytest.mark.xfail(strict=True, reason="sync of tiny-study take s001 is 15 ms off (issue 9, sync to 2 ms)")
-
-
-@_SYNC_KNOWN_FAILURE
 def test_clock_offset_within_5_ms(prepared, tiny_study):
     info = json.loads((prepared / "meta" / "info.json").read_text())
     errs = {sid: s["sync"]["mocap_to_host_s"] - _truth(tiny_study, sid)["mocap_to_host_s"] for sid, s in info["sessions"].items()}
     assert max(abs(e) for e in errs.values()) < 0.005, errs
 
 
-@_SYNC_KNOWN_FAILURE
 def test_labels_match_truth(prepared, tiny_study):
     fr = pd.read_parquet(prepared / "frames.parquet")
     sq = []

@@ -20,7 +20,7 @@ from .loads import Scenario, apply as apply_load, draw_scenario
 from .mocap import add_noise, draw_base_pose, to_booth, untracked_mask, write_motive_csv
 from .renderer import CameraRenderer, Look, flicker_factor, view_from_strains
 from .shape import N_SEGMENTS, tip_pose_from_strains
-from .trajectories import servo_goal, servo_present
+from .trajectories import SYNC_SWEEPS, servo_goal, servo_present
 
 FPS = 30.0
 MOCAP_HZ = 60.0
@@ -118,7 +118,7 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
     folder = Path(folder)
     (folder / "truth").mkdir()
     grid = np.arange(0.0, plan.mocap_end_s + 0.5, DT)
-    goal = servo_goal(grid[-1], DT, rng, start_s=plan.motion_start_s)[: len(grid)]
+    goal = servo_goal(grid[-1], DT, rng, start_s=plan.motion_start_s, sync_sweeps=SYNC_SWEEPS)[: len(grid)]
     present = servo_present(goal, DT)
     bend = bend_history(present, DT, build, plan.wear)
 

@@ -13,6 +13,11 @@ SERVO_MAX_DEG = 180.0  # full rotation of the counter-rotating sockets
 SERVO_SLEW_DEG_S = 330.0  # Dynamixel MX-28 no-load speed ~55 rpm
 SERVO_TAU_S = 0.04  # position loop response
 SERVO_RESOLUTION_DEG = 360.0 / 4096  # MX-28 encoder step
+# The sync sweep the recording guide asks for after the flash (docs/recording.md): the finger
+# passes the same poses moving both ways, which is what prepare's clock refinement needs.
+SYNC_SWEEP_DEG = 120.0
+SYNC_SWEEP_DEG_S = 120.0
+SYNC_SWEEPS = 2
 
 
 def _segment(kind: str, n: int, dt: float, start: float, rng: np.random.Generator) -> np.ndarray:
@@ -35,11 +40,23 @@ def _segment(kind: str, n: int, dt: float, start: float, rng: np.random.Generato
     return np.full(n, start)  # hold
 
 
-def servo_goal(duration_s: float, dt: float, rng: np.random.Generator, start_s: float = 0.0) -> np.ndarray:
-    """Goal angle (deg) on a uniform grid of ``duration_s``; 0 (straight) until ``start_s``."""
+def sync_sweep_s(sweeps: int = SYNC_SWEEPS) -> float:
+    """How long ``sweeps`` sync sweeps (0 -> SYNC_SWEEP_DEG -> 0 each) last."""
+    return sweeps * 2.0 * SYNC_SWEEP_DEG / SYNC_SWEEP_DEG_S
+
+
+def servo_goal(duration_s: float, dt: float, rng: np.random.Generator, start_s: float = 0.0,
+               sync_sweeps: int = 0) -> np.ndarray:
+    """Goal angle (deg) on a uniform grid of ``duration_s``; 0 (straight) until ``start_s``, then
+    ``sync_sweeps`` triangle sweeps to SYNC_SWEEP_DEG and back, then the session's own programme."""
     n_total = int(np.ceil(duration_s / dt)) + 1
     n_lead = min(n_total, int(start_s / dt))
     out = [np.zeros(n_lead)]
+    if sync_sweeps:
+        t = np.arange(min(n_total - n_lead, int(round(sync_sweep_s(sync_sweeps) / dt)))) * dt
+        phase = (t * SYNC_SWEEP_DEG_S / SYNC_SWEEP_DEG) % 2.0
+        out.append(SYNC_SWEEP_DEG * np.where(phase < 1.0, phase, 2.0 - phase))
+        n_lead += len(t)
     weights = rng.dirichlet(np.ones(4))  # this session's mixture of segment kinds
     kinds = ["sine", "ramp", "steps", "hold"]
     level, filled = 0.0, n_lead
