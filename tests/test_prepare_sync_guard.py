@@ -189,7 +189,9 @@ def test_demo_report_shows_each_takes_sync_error_from_prepare(tiny_study, tmp_pa
 
 def test_held_pixels_are_retimed_between_the_frames_they_were_coded_in():
     """A codec that copies a pixel until its change exceeds the quantiser makes images lag; the
-    re-timed thumbnails follow the scene instead (and keep every coded value as it was)."""
+    re-timed thumbnails lag less (and keep every coded value as it was). An unchanged pixel may
+    also be an up-to-date one, so only half of a held pixel's lag is taken out
+    (sync.HELD_PIXEL_SHARE): here, where every unchanged pixel is truly held, the error halves."""
     from tipsense.prepare.sync import undo_held_pixels
 
     t = 1.7e9 + np.arange(90) / 30.0  # epoch-like host clock
@@ -207,4 +209,4 @@ def test_held_pixels_are_retimed_between_the_frames_they_were_coded_in():
     moving[-5:] = False  # after the last coding there is nothing to interpolate toward
     err_held = np.sqrt(np.mean((held - scene)[moving] ** 2))
     err_fixed = np.sqrt(np.mean((fixed - scene)[moving] ** 2))
-    assert err_fixed < 0.25 * err_held, (err_fixed, err_held)
+    assert err_fixed < 0.6 * err_held, (err_fixed, err_held)

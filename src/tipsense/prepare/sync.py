@@ -428,6 +428,16 @@ def describe_flash(cams: dict[str, CameraFlash], mocap: MocapFlash | None) -> st
     return "; ".join(parts)
 
 
+# An unchanged pixel is not always a held one: in a block the encoder did code, a pixel whose
+# scene moved by less than a quantiser step decodes unchanged and yet is up to date. From the
+# decoded values alone the two cannot be told apart, so a pixel that did not change is moved half
+# of the way linear interpolation would move a surely held one. Measured on the twin's libx264
+# streams with prepare's sync against the truth (two 10-take studies with sync sweeps): the mean
+# offset error is -1.08 and -0.83 ms when every unchanged pixel is treated as held, +0.87 and
+# +0.83 ms when none is, -0.17 and -0.01 ms at one half.
+HELD_PIXEL_SHARE = 0.5
+
+
 def undo_held_pixels(t: np.ndarray, thumbs: np.ndarray) -> np.ndarray:
     """Thumbnails with the video codec's held pixels re-timed: each pixel interpolated in time
     between the frames where it changed.
@@ -452,9 +462,10 @@ def undo_held_pixels(t: np.ndarray, thumbs: np.ndarray) -> np.ndarray:
     nxt_in = np.minimum(nxt, n - 1)
     tl, tn, tk = t[last], t[nxt_in], t[:, None]
     # Coded pixels and those never coded again keep their value (w = 0); a held pixel's value is
-    # its value when last coded, bit for bit, so it moves toward its next coded value.
+    # its value when last coded, bit for bit, so it moves toward its next coded value, by
+    # HELD_PIXEL_SHARE of the way linear interpolation would take it.
     held = ~coded & (nxt < n)
-    w = np.where(held, (tk - tl) / np.where(held, tn - tl, np.float32(1)), np.float32(0))
+    w = np.where(held, (tk - tl) / np.where(held, tn - tl, np.float32(1)), np.float32(0)) * np.float32(HELD_PIXEL_SHARE)
     out = flat + w * (np.take_along_axis(flat, nxt_in, axis=0) - flat)
     return out.reshape(np.shape(thumbs))
 
