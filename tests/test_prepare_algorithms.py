@@ -179,3 +179,21 @@ def test_smoothing_is_the_three_tap_gaussian():
     x = segs[0].p[:, 0]
     assert np.count_nonzero(x > 1e-12) == 3
     assert x[4] == pytest.approx(x[6]) and x.sum() == pytest.approx(1.0)
+
+
+def test_base_jitter_is_not_movement_but_a_bump_is():
+    """A fixed base seen through a booth's orientation jitter (0.2 deg per axis, the twin's worst)
+    is still averaged into one pose, so its jitter never reaches the labels; a base bumped by 1 mm
+    halfway through the take is used per sample."""
+    rng = np.random.default_rng(1)
+    n = 1200  # 20 s at 60 Hz
+    r_base = Rotation.from_euler("xyz", [5, 10, -30], degrees=True)
+    p_base = np.array([0.0, 20.0, 900.0])
+    bq = (r_base * Rotation.from_rotvec(rng.normal(0, np.radians(0.2), size=(n, 3)))).as_quat()
+    bp = p_base + rng.normal(0, 0.12, size=(n, 3))
+    base = clean.base_pose_from_body(bp, bq)
+    assert base.static, (base.spread_mm, base.spread_deg)
+    assert np.degrees((base.rot.inv() * r_base).magnitude()) < 0.05
+    bumped = bp.copy()
+    bumped[n // 2:, 0] += 1.0
+    assert not clean.base_pose_from_body(bumped, bq).static

@@ -17,8 +17,11 @@ import time
 
 import pytest
 
+from tipsense.sim.trajectories import sync_sweep_s
+
 SIZE = (64, 64)
-TRAJECTORIES, SECONDS, EPOCHS = 10, 10.0, 12
+# Each take opens with the recording guide's sync sweeps; the same 10 s of its own programme follow.
+TRAJECTORIES, SECONDS, EPOCHS = 12, 10.0 + sync_sweep_s(), 12
 
 
 @pytest.fixture(scope="module")

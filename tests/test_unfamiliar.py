@@ -8,7 +8,11 @@ import pytest
 
 @pytest.mark.slow
 def test_a_much_brighter_room_is_flagged_unfamiliar_and_widens_sigma(tmp_path, tmp_path_factory, tiny_study):
-    from deploy_helpers import INPUT, trained_tipnet
+    """The training study's own takes, as recorded and again in a room four times brighter than any
+    the training study drew (the same builds, servo programmes and loads: only the light differs).
+    A take of a new build is not used as the familiar case: with three training builds, how novel a
+    fourth looks is a matter of luck, and the test was at the mercy of it."""
+    from deploy_helpers import INPUT, prepared_dataset, trained_tipnet
 
     from tipsense.evaluate import predict_dataset
     from tipsense.metrics import prediction_metrics
@@ -16,14 +20,13 @@ def test_a_much_brighter_room_is_flagged_unfamiliar_and_widens_sigma(tmp_path, t
     from tipsense.sim.study import simulate_study
 
     run = trained_tipnet(tmp_path_factory, tiny_study)
+    bright = simulate_study(tmp_path / "bright" / "study", trajectories=3, seconds=6.0, marker=True, seed=0,
+                            size=(160, 120), progress=False, look={"ambient": 4.0})
+    prepare_dataset(bright, tmp_path / "bright" / "dataset", size=INPUT, progress=False, threads=1)
     results = {}
-    # the same new take twice (a seed the model never saw): as drawn, and at ambient 4 where the
-    # training study draws 0..1.2
-    for name, look in (("as_drawn", None), ("bright", {"ambient": 4.0})):
-        sessions = simulate_study(tmp_path / name / "study", trajectories=1, seconds=3.0, seed=7, size=(160, 120),
-                                  progress=False, look=look)
-        prepare_dataset(sessions, tmp_path / name / "dataset", size=INPUT, progress=False, threads=1)
-        m = prediction_metrics(predict_dataset(run, tmp_path / name / "dataset", split="all"), split="all")
+    for name, dataset in (("as_drawn", prepared_dataset(tmp_path_factory, tiny_study)),
+                          ("bright", tmp_path / "bright" / "dataset")):
+        m = prediction_metrics(predict_dataset(run, dataset, split="all"), split="all")
         v = m["validity"]
         results[name] = {"unfamiliar": v["by_reason"].get("unfamiliar", 0) / v["frames"],
                          "sigma_x": m["uncertainty"]["mean_sigma_mm"]["x"]}

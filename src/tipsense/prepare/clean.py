@@ -20,9 +20,14 @@ from .sync import runs_of
 SMOOTH_SIGMA = 1.0
 SMOOTH_RADIUS = 1
 SUBSAMPLE = 2
-# A static base moves less than this over the take (robust spread), else use it per sample.
+# A static base moves less than this over the take, else use it per sample. The spread is taken
+# over means of STATIC_BASE_BLOCK consecutive samples: a booth's jitter averages out there and a
+# real movement (the rig bumped or carried) does not. Single samples mistook jitter for movement:
+# 0.2 deg of orientation jitter per axis puts 5 % of samples 0.56 deg off, and the per-sample base
+# then added 0.3 mm of noise to every label through the ~100 mm lever arm.
 STATIC_BASE_MM = 0.5
 STATIC_BASE_DEG = 0.3
+STATIC_BASE_BLOCK = 30
 
 
 def fill_single_gaps(pos: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
@@ -74,9 +79,10 @@ def base_pose_from_body(pos: np.ndarray, quat: np.ndarray) -> BasePose:
     d = np.linalg.norm(p_ok - p_med, axis=1)
     r_all = Rotation.from_quat(q_ok)
     r_mean = r_all.mean()
-    ang = np.degrees((r_mean.inv() * r_all).magnitude())
-    spread_mm = float(np.percentile(d, 95))
-    spread_deg = float(np.percentile(ang, 95))
+    rotvec = (r_mean.inv() * r_all).as_rotvec()  # small: averaging its components is averaging rotations
+    ang = np.degrees(np.linalg.norm(rotvec, axis=1))
+    spread_mm = float(np.percentile(np.linalg.norm(_block_means(p_ok - p_med), axis=1), 95))
+    spread_deg = float(np.percentile(np.degrees(np.linalg.norm(_block_means(rotvec), axis=1)), 95))
     if spread_mm <= STATIC_BASE_MM and spread_deg <= STATIC_BASE_DEG:
         # Trim the worst 5 % (marker swaps, reflections) before averaging.
         keep = (d <= np.percentile(d, 95)) & (ang <= np.percentile(ang, 95))
@@ -89,6 +95,12 @@ def base_pose_from_body(pos: np.ndarray, quat: np.ndarray) -> BasePose:
             source="rigid body (robust mean)",
         )
     return BasePose(p=pos, rot=None, static=False, spread_mm=spread_mm, spread_deg=spread_deg, source="rigid body (per sample)")  # type: ignore[arg-type]
+
+
+def _block_means(x: np.ndarray, block: int = STATIC_BASE_BLOCK) -> np.ndarray:
+    """Means of consecutive blocks of ``block`` rows (the last, shorter one included)."""
+    starts = np.arange(0, len(x), block)
+    return np.add.reduceat(x, starts, axis=0) / np.diff(np.append(starts, len(x)))[:, None]
 
 
 def base_pose_fixed(p, q) -> BasePose:
