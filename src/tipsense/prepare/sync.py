@@ -439,8 +439,8 @@ HELD_PIXEL_SHARE = 0.5
 
 
 def undo_held_pixels(t: np.ndarray, thumbs: np.ndarray) -> np.ndarray:
-    """Thumbnails with the video codec's held pixels re-timed: each pixel interpolated in time
-    between the frames where it changed.
+    """Thumbnails with the video codec's held pixels re-timed: each pixel moved toward the line
+    between the frames where it changed (HELD_PIXEL_SHARE of the way).
 
     An H.264 encoder skips blocks whose change is below its quantiser and copies them from the
     previous frame, bit for bit; a copied pixel shows the scene as it was when last coded. In a
