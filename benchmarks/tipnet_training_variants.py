@@ -6,7 +6,7 @@ scored on the unseen test takes (Euclidean MSE, by condition, and the sigmas' co
 
 Where models_ablation.py varies the architecture, this varies how TipNet is trained: the servo
 angle's per-window noise, the dropped runs of frames that teach coasting, the appearance
-features, the input standardisation. Training constants are module attributes of
+features, the input standardisation, the average of the weights, the loss's weights per axis. Training constants are module attributes of
 tipsense.train_seq, set here per variant. With several seeds (each its own split and
 initialisation) every variant runs on every seed, and each variant's geometric-mean MSE ratio to
 the default over the seeds is reported: single runs on studies this small move 2-3x. Prints one
@@ -42,6 +42,10 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "image-servo-swap-passes-4": ({"arch": {"input_norm": "image"}}, {"SERVO_SWAP_SHARE": 0.5, "EPOCH_PASSES": 4}),
     "jitter-0.4": ({"jitter": 0.4}, {}),
     "lr-1e-3": ({"lr": 1e-3}, {}),
+    "no-ema": ({}, {"EMA_DECAY": 0.0}),  # the raw weights of the best epoch, no average
+    "ema-0.97": ({}, {"EMA_DECAY": 0.97}),
+    "axis-weight-0.5": ({}, {"AXIS_WEIGHT_POWER": 0.5}),
+    "axis-weight-1": ({}, {"AXIS_WEIGHT_POWER": 1.0}),  # the position loss in mm², as judged
 }
 
 
@@ -60,7 +64,7 @@ def main(argv=None) -> int:
         ap.error(f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}")
     out = args.out or Path(tempfile.mkdtemp(prefix="tipnet_variants_"))
     defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
-                                            "SERVO_SWAP_SHARE", "EPOCH_PASSES")}
+                                            "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER")}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

@@ -181,8 +181,12 @@ def evaluate(model, ds, rows, *, norm, tmean, tstd, device, batch_size=64, rank=
 # ------------------------------------------------------------------------------ checkpoints
 
 
-def _save_checkpoint(run: Path, model: nn.Module, optimizer, state: dict[str, Any]) -> None:
+def _save_checkpoint(run: Path, model: nn.Module, optimizer, state: dict[str, Any],
+                     extra: dict[str, nn.Module] | None = None) -> None:
+    """``extra``: further modules whose state goes in under their name as a prefix (e.g. "ema")."""
     tensors = {f"model/{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    for prefix, module in (extra or {}).items():
+        tensors.update({f"{prefix}/{k}": v.detach().cpu().contiguous() for k, v in module.state_dict().items()})
     opt = optimizer.state_dict()
     for pid, st in opt["state"].items():
         for name, v in st.items():
@@ -209,6 +213,13 @@ def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
     return model_state, {"state": opt_state, "param_groups": state.pop("param_groups")}, state
 
 
+def load_checkpoint_part(run: Path, prefix: str) -> dict[str, torch.Tensor]:
+    """The state of a module saved in the checkpoint under ``prefix`` (see _save_checkpoint's
+    ``extra``); empty when the checkpoint has none."""
+    tensors = load_file(str(run / "checkpoint.safetensors"))
+    return {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
+
+
 def _save_model_atomic(run: Path, model: nn.Module, meta: dict[str, Any]) -> None:
     """Write model.safetensors + model.json beside each other, each renamed into place."""
     tmp = Path(tempfile.mkdtemp(prefix=".model.", dir=run))
@@ -224,10 +235,15 @@ def _save_model_atomic(run: Path, model: nn.Module, meta: dict[str, Any]) -> Non
 
 def record_epoch(work: Path | None, net: nn.Module, optimizer, *, state: dict[str, Any], history: list[dict[str, Any]],
                  meta: dict[str, Any], patience: int, world: int, device: torch.device,
-                 checkpoint: dict[str, Any]) -> bool:
+                 checkpoint: dict[str, Any], judged: nn.Module | None = None,
+                 extra: dict[str, nn.Module] | None = None) -> bool:
     """After an epoch (its row last in ``history``): early-stopping bookkeeping in ``state`` and,
     where ``work`` is given (the writing rank), the best weights, model.json, metrics.csv and the
     checkpoint (``checkpoint`` adds to it what --resume needs). Returns whether to stop early.
+
+    ``judged``: the module whose weights were validated and become the run's model when they are
+    the best so far (default ``net``, the one being trained; e.g. an average of its weights);
+    ``extra`` modules are kept in the checkpoint beside ``net`` (see _save_checkpoint).
 
     Early stopping watches the validation MSE in mm² (the seed's figure), not the standardised
     loss: an axis that barely moves (small std) would otherwise dominate with its noise."""
@@ -245,13 +261,13 @@ def record_epoch(work: Path | None, net: nn.Module, optimizer, *, state: dict[st
                         "best_val_mse_mm2": state["best_val_mse"], "stopped_early": stopped_early,
                         "world_size": world, "device": device.type}
     if improved:
-        _save_model_atomic(work, net, meta)
+        _save_model_atomic(work, net if judged is None else judged, meta)
     else:  # keep the best weights, but record how far training went
         old = json.loads((work / "model.json").read_text())
         old["training"] = meta["training"]
         write_text_atomic(work / "model.json", json.dumps(old, indent=2) + "\n")
     _write_metrics(work, history)
-    _save_checkpoint(work, net, optimizer, {**state, **checkpoint})
+    _save_checkpoint(work, net, optimizer, {**state, **checkpoint}, extra)
     return stopped_early
 
 

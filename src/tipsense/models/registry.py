@@ -89,10 +89,13 @@ def load_model(run_dir: str | Path) -> tuple[nn.Module, dict[str, Any]]:
     if not weights.is_file():
         raise InputError(weights, "missing: a model folder needs model.json and model.safetensors")
     inp = meta["input"]
+    arch = dict(meta.get("arch", {}))
+    if meta["architecture"] == "tipnet" and "novelty_image_stats" not in arch:
+        arch["novelty_image_stats"] = False  # written before the option: its novelty buffers are the features' alone
     try:
         model = build_model(
             meta["architecture"], outputs=len(meta["targets"]["names"]), input_size=(inp["width"], inp["height"]),
-            **meta.get("arch", {}),
+            **arch,
         )
     except (ValueError, TypeError) as e:
         raise InputError(run_dir / "model.json", str(e)) from None

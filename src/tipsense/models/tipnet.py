@@ -29,7 +29,8 @@ texture it has. So TipNet
   errors whose mean is detached, so the uncertainty never pulls the estimate), scaled by one
   temperature per output fitted on the validation split (``sigma_scale`` buffers);
 - measures how familiar the cameras' image features are: the mean squared standardised distance
-  of each feature from the training frames' mean (``novelty``, about 1 for frames like the training data). A frame
+  of each feature from the training frames' mean (``novelty``, about 1 for frames like the training
+  data), and apart from them the same of each image's own mean and spread. A frame
   further than ``novelty_limit`` (set on the validation split) is treated like an invalid one;
 - coasts through invalid frames: the image features of a frame marked invalid (or unfamiliar) are
   replaced by a learned "no image" vector, so the estimate comes from the held state and the servo
@@ -124,6 +125,7 @@ class TipNet(nn.Module):
         stem: str = "patch4",
         appearance: bool = True,
         input_norm: str = "dataset",
+        novelty_image_stats: bool = True,
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -132,7 +134,8 @@ class TipNet(nn.Module):
                         "orientation": bool(orientation), "widths": [int(w) for w in widths],
                         "strides": None if strides is None else [int(v) for v in strides],
                         "keypoints": int(keypoints), "hidden": int(hidden), "pool": int(pool), "stem": stem,
-                        "appearance": bool(appearance), "input_norm": input_norm}
+                        "appearance": bool(appearance), "input_norm": input_norm,
+                        "novelty_image_stats": bool(novelty_image_stats)}
         if temporal not in ("gru", "none"):
             raise ValueError(f"temporal must be 'gru' or 'none', got {temporal!r}")
         if outputs != 3:
@@ -163,9 +166,14 @@ class TipNet(nn.Module):
         self.appearance = bool(appearance)
         per_camera = 2 * keypoints + (c_in if self.appearance else 0)
         self.features = self.cameras * per_camera  # image features per frame, all cameras
-        # Novelty also watches each image's own mean and spread, which a per-image
-        # standardised input hides from the network (a much brighter room must still stand out).
-        self.novelty_size = self.features + (2 * self.cameras if input_norm == "image" else 0)
+        # Novelty also watches each image's own mean and spread (a much brighter room must stand
+        # out). A per-image standardised input hides them from the network; with the dataset's
+        # standardisation they reach it, but whether the learned features move with them is the
+        # training's luck: one run flagged 87 % of a 4x brighter room's frames, the same run with
+        # the weights averaged (train_seq.EMA_DECAY) none. ``novelty_image_stats=False``: the
+        # features alone, as model folders written before this option score them.
+        self.image_stats = input_norm == "image" or bool(novelty_image_stats)
+        self.novelty_size = self.features + (2 * self.cameras if self.image_stats else 0)
         # What a frame that must not be trusted contributes instead of its image features (learned).
         self.no_image = nn.Parameter(torch.zeros(self.features))
         self.embed = nn.Sequential(nn.Linear(self.features + int(self.use_servo), hidden), nn.ReLU(inplace=True))
@@ -203,17 +211,18 @@ class TipNet(nn.Module):
 
     def image_features(self, x01: torch.Tensor) -> torch.Tensor:
         """(N, cameras, H, W) grey in [0, 1] -> (N, novelty_size): keypoints + channel means per
-        camera (the first ``features``, what the network reads), then with ``input_norm="image"``
-        each camera's image mean and standard deviation (read by the novelty test only)."""
+        camera (the first ``features``, what the network reads), then (``image_stats``) each
+        camera's image mean and standard deviation (read by the novelty test only)."""
         n = x01.shape[0]
         x = x01.reshape(n * self.cameras, 1, *x01.shape[-2:])
+        if self.image_stats:
+            mean = x.mean(dim=(2, 3), keepdim=True)
+            std = (x - mean).pow(2).mean(dim=(2, 3), keepdim=True).sqrt()
         if self.input_norm == "image":
             # Each image standardised on its own, for rigs whose lighting changes between takes (a
             # dark room shows the base alone, lab lights the whole slit pattern). Measured over 3
             # seeds on 3 mixed studies it is no better on the whole: 0.54x the MSE on the demo's
             # study, 1.09x and 1.63x on two others (docs/models.md), so it is an option.
-            mean = x.mean(dim=(2, 3), keepdim=True)
-            std = (x - mean).pow(2).mean(dim=(2, 3), keepdim=True).sqrt()
             x = (x - mean) / (std + IMAGE_STD_FLOOR)
         else:
             x = (x - self.image_mean) / self.image_std
@@ -222,15 +231,15 @@ class TipNet(nn.Module):
         feat = self.trunk(x)
         parts = [self.keypoints(feat)] + ([feat.mean(dim=(2, 3))] if self.appearance else [])
         z = torch.cat(parts, dim=1).reshape(n, -1)
-        if self.input_norm == "image":
+        if self.image_stats:
             z = torch.cat([z, torch.cat([mean, std], dim=1).reshape(n, -1)], dim=1)
         return z
 
     def novelty(self, z: torch.Tensor) -> torch.Tensor:
         """(N, novelty_size) -> (N,): mean squared standardised distance from the training features
-        (~1 for frames like them). With per-image input standardisation the images' own mean and
-        spread are scored apart and the larger score counts: averaged in with the network's many
-        features, a room twice as bright would not register."""
+        (~1 for frames like them). The images' own mean and spread (``image_stats``) are scored
+        apart and the larger score counts: averaged in with the network's many features, a room
+        twice as bright would not register."""
         d2 = ((z - self.novelty_mean) * self.novelty_scale).pow(2)
         if self.novelty_size == self.features:
             return d2.mean(dim=1)

@@ -1,0 +1,40 @@
+"""TipNet's training loop: the weights it keeps are an average over the optimizer's steps, and a
+resumed run carries that average on instead of starting it again."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import torch
+from deploy_helpers import prepared_dataset
+from safetensors.torch import load_file
+
+from tipsense.train import train
+
+
+def _epochs(run):
+    with (run / "metrics.csv").open() as f:
+        return [int(row["epoch"]) for row in csv.DictReader(f)]
+
+
+def test_the_saved_model_is_the_weight_average_and_resume_carries_it_on(tiny_study, tmp_path_factory, tmp_path):
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    run = tmp_path / "run"
+    kw = dict(model="tipnet", split="frame", seed=0, device="cpu", progress=False, patience=50)
+    train(dataset, run, epochs=2, **kw)
+    ckpt = load_file(str(run / "checkpoint.safetensors"))
+    raw = {k[len("model/"):]: v for k, v in ckpt.items() if k.startswith("model/")}
+    average = {k[len("ema/module."):]: v for k, v in ckpt.items() if k.startswith("ema/module.")}
+    assert average.keys() == raw.keys() and "ema/n_averaged" in ckpt
+    assert int(ckpt["ema/n_averaged"]) > 1  # one update per optimizer step, over both epochs
+    name = "head.2.weight"
+    assert not torch.equal(raw[name], average[name])  # the average lags the weights being trained
+    if json.loads((run / "model.json").read_text())["training"]["best_epoch"] == 2:
+        assert torch.equal(load_file(str(run / "model.safetensors"))[name], average[name])
+
+    summary = train(dataset, run, epochs=3, resume=True, **kw)
+    assert summary["epochs_run"] == 3 and _epochs(run) == [1, 2, 3]
+    resumed = load_file(str(run / "checkpoint.safetensors"))
+    # counted on from the first run's steps, not restarted at the resumed weights
+    assert int(resumed["ema/n_averaged"]) > int(ckpt["ema/n_averaged"])
