@@ -130,7 +130,7 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
               conditions=("free", "contact", "payload", "push"))  # one take per condition
     a, b, c = (tmp_path / n for n in "abc")
     simulate_study(a, seed=7, **kw)
-    simulate_study(b, seed=7, **kw)
+    simulate_study(b, seed=7, workers=2, **kw)  # takes recorded in two processes: the same bytes
     simulate_study(c, seed=8, **kw)
     da = _digest(a)
     assert da == _digest(b) and len(da) == 1 + 4 * 8

@@ -85,7 +85,7 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
                                   f" ({', '.join(cfg.conditions)})")
     study = out / "study"
     sessions = simulate_study(study, trajectories=cfg.trajectories, seconds=cfg.seconds, marker=True, seed=cfg.seed,
-                              size=cfg.size, conditions=cfg.conditions)
+                              size=cfg.size, conditions=cfg.conditions, workers=None)
     timings["simulate"] = time.perf_counter() - t0
 
     t0 = _step(console, 2, total, "preparing the dataset (flash sync, cleaning, labels, frame caches)")

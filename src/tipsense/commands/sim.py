@@ -29,6 +29,9 @@ def simulate(
              "A value such as 4 records a room brighter than any default study."),
     wear: float = typer.Option(
         None, "--wear", help="Wear of every take's finger, 0 new .. 1 worn out (default: grows over each build's takes)."),
+    workers: int = typer.Option(
+        0, "--workers", min=0, help="Takes recorded at once, each in its own process (0: one per CPU core). "
+                                    "The bytes written do not depend on it."),
 ):
     """Record a simulated study with the digital twin of the rig."""
     from ..sim.loads import parse_conditions
@@ -37,7 +40,7 @@ def simulate(
     look = {k: v for k, v in (("ambient", ambient), ("wear", wear)) if v is not None}
     sessions = simulate_study(
         out, trajectories=trajectories, seconds=seconds, marker=marker, seed=seed, size=parse_size(size),
-        conditions=parse_conditions(conditions), look=look or None,
+        conditions=parse_conditions(conditions), look=look or None, workers=workers or None,
     )
     typer.echo(f"wrote {len(sessions)} sessions to {out}")
 

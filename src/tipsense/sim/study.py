@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -80,7 +81,7 @@ def draw_look(rng: np.random.Generator, *, wear: float, marker: bool) -> Look:
 
 def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = True, seed: int = 0,
                    size=(480, 360), progress: bool = True, conditions=("free",),
-                   look: dict | None = None) -> list[Path]:
+                   look: dict | None = None, workers: int | None = 1) -> list[Path]:
     """Write ``out/study.json`` and one raw session per trajectory (``out/s000`` ...); returns their paths.
 
     Take i is recorded under ``conditions[i % len(conditions)]`` (free, contact, payload, push), so
@@ -90,6 +91,11 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
     ``look`` overrides fields of every take's ``Look`` (keys of ``LOOK_OVERRIDE_RANGES``, e.g.
     ``{"ambient": 4.0}``), to record conditions unlike any default study. Everything else is drawn
     exactly as without it, so the same seed gives the same motion, timing and noise.
+
+    ``workers``: takes recorded at once, each in its own process (None: one per CPU core). Every
+    take draws from its own generator and encodes on one thread, so the bytes do not depend on it.
+    The worker processes are spawned, so a script that asks for more than one must keep its own
+    work under ``if __name__ == "__main__":``, as multiprocessing requires.
     """
     overrides = check_look_overrides(look)
     conditions = tuple(conditions)
@@ -123,10 +129,14 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
         total_frames += 2 * int((plan.end_s - plan.cam_start_s) * FPS)
 
     with atomic_dir(out) as tmp, _progress(progress, total_frames) as advance:
-        for plan, build, rng in plans:
-            folder = tmp / plan.name
-            folder.mkdir()
-            record_session(folder, plan, build, (w, h), rng, advance)
+        jobs = [(tmp / plan.name, plan, build, (w, h), rng) for plan, build, rng in plans]
+        n_workers = min(len(jobs), _cores() if workers is None else max(1, int(workers)))
+        if n_workers == 1:
+            for job in jobs:
+                job[0].mkdir()
+                record_session(*job, advance)
+        else:
+            _record_in_processes(jobs, n_workers, advance)
         study = {
             "schema": "tipsense.study/1",
             "created_by": "tipsense simulate",
@@ -138,6 +148,57 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
         }
         (tmp / "study.json").write_text(json.dumps(study, indent=2) + "\n", encoding="utf-8")
     return [out / n for n in names]
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+# A worker reports its frames to the progress bar in batches: one message per frame would cost
+# an inter-process round trip each.
+_PROGRESS_BATCH = 32
+
+
+def _record_job(job, queue) -> None:
+    """One take, in a worker process (top level, so that it can be sent there)."""
+    folder = job[0]
+    folder.mkdir()
+    pending = [0]
+
+    def advance(n: int) -> None:
+        pending[0] += n
+        if queue is not None and pending[0] >= _PROGRESS_BATCH:
+            queue.put(pending[0])
+            pending[0] = 0
+
+    record_session(*job, advance)
+    if queue is not None and pending[0]:
+        queue.put(pending[0])
+
+
+def _record_in_processes(jobs: list, workers: int, advance) -> None:
+    """Record the takes in ``workers`` processes, feeding their frame counts to ``advance``. A
+    failed take's error is raised here; on any error (or Ctrl-C) the workers are stopped at once
+    (multiprocessing.Pool's exit terminates them) and the caller's temporary folder goes."""
+    import multiprocessing
+    import queue as queue_mod
+
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold torch's threads
+    with ctx.Manager() as manager, ctx.Pool(workers) as pool:
+        frames = manager.Queue()
+        results = [pool.apply_async(_record_job, (job, frames)) for job in jobs]
+        while not all(r.ready() for r in results):
+            try:
+                advance(frames.get(timeout=0.1))
+            except queue_mod.Empty:
+                pass
+        while not frames.empty():
+            advance(frames.get())
+        for r in results:
+            r.get()  # re-raises a worker's error
 
 
 class _progress:
