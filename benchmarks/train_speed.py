@@ -59,16 +59,23 @@ def tipnet_step(data: Path):
     jitter = TS.make_jitter(0.2, rng)
     per_step = 8  # windows, train's default batch
     net.train()
+    ema = None
+    if TS.EMA_DECAY > 0:
+        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+        ema = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(TS.EMA_DECAY), use_buffers=True)
 
     def step(i):
         items = [(int(rng.integers(len(takes))), int(rng.integers(0, len(takes[0].t) - TS.WINDOW))) for _ in range(per_step)]
         x, servo, valid, learn, xyz, rot = batcher.batch(items, TS.WINDOW)
         learn[:, :TS.BURN_IN] = False
-        pos, r, _ = net(jitter(x), servo, valid)
-        loss, _, _ = TS._loss(pos, r, xyz, rot, learn, net.target_std)
+        out = net(jitter(x), servo, valid)
+        loss, _, _ = TS._loss(out, xyz, rot, learn, net.target_std)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        if ema is not None:  # training keeps the average of the weights after every step
+            ema.update_parameters(net)
 
     # a window's burn-in frames are computed but not scored: count only the scored samples
     return step, per_step * (TS.WINDOW - TS.BURN_IN)
