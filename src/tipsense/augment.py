@@ -1,8 +1,8 @@
 """A faster hue step for kornia's ColorJitter (the seed's recipe: brightness, contrast, saturation
 and hue jitter of 0.2 on every training image).
 
-kornia turns each image to HSV and back to shift its hue: two thirds of SimpleCNN's whole
-augmentation time and 35 % of a training step on this machine. The shift needs less: it keeps
+kornia turns each image to HSV and back to shift its hue: three quarters of SimpleCNN's whole
+augmentation time and about a third of a training step on this machine. The shift needs less: it keeps
 each pixel's largest and smallest channel (value and chroma) and only moves where between them
 the third one lies, which the closed form of the HSV-to-RGB map gives in a few tensor operations
 (f(n) = V - C * clamp(min(k, 4 - k), 0, 1), k = (n + H) mod 6 for n = 5, 3, 1; H in sextants).

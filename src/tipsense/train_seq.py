@@ -35,7 +35,9 @@ WINDOW = 32
 BURN_IN = 8
 # Each axis's squared error (standardised by its training spread) is weighted by
 # (std_axis² / mean std²) ** this power: 0 weighs the axes alike in standard deviations, 1 in mm²
-# (the figure that is judged, where y's 4 mm spread counts for little beside x's 20).
+# (the figure that is judged, where y's 4 mm spread counts for little beside x's 20). Off: over
+# the demo's two studies x 2 initialisations 1 gave 172 mm² and 0.5 gave 123, against 123 at 0
+# (docs/models.md).
 AXIS_WEIGHT_POWER = 0.0
 ROTATION_WEIGHT = 1.0  # matrix-element MSE (~rad²) against standardised position MSE
 # Per-window servo perturbation in training: builds differ in gain (60-80 deg of bend at 180 deg of
