@@ -162,43 +162,64 @@ def _cores() -> int:
 _PROGRESS_BATCH = 32
 
 
-def _record_job(job, queue) -> None:
-    """One take, in a worker process (top level, so that it can be sent there)."""
-    folder = job[0]
-    folder.mkdir()
-    pending = [0]
+def _record_job(index: int, job, messages) -> None:
+    """One take, in a worker process (top level, so that it can be sent there); reports
+    ("frames", index, n), then ("done", index, None) or ("error", index, message)."""
+    try:
+        job[0].mkdir()
+        pending = [0]
 
-    def advance(n: int) -> None:
-        pending[0] += n
-        if queue is not None and pending[0] >= _PROGRESS_BATCH:
-            queue.put(pending[0])
-            pending[0] = 0
+        def advance(n: int) -> None:
+            pending[0] += n
+            if pending[0] >= _PROGRESS_BATCH:
+                messages.put(("frames", index, pending[0]))
+                pending[0] = 0
 
-    record_session(*job, advance)
-    if queue is not None and pending[0]:
-        queue.put(pending[0])
+        record_session(*job, advance)
+        messages.put(("frames", index, pending[0]))
+        messages.put(("done", index, None))
+    except BaseException as e:  # reported as text: not every exception survives pickling
+        messages.put(("error", index, f"{type(e).__name__}: {e}"))
 
 
 def _record_in_processes(jobs: list, workers: int, advance) -> None:
-    """Record the takes in ``workers`` processes, feeding their frame counts to ``advance``. A
-    failed take's error is raised here; on any error (or Ctrl-C) the workers are stopped at once
-    (multiprocessing.Pool's exit terminates them) and the caller's temporary folder goes."""
+    """Record the takes in at most ``workers`` processes at a time, feeding their frame counts to
+    ``advance``. A take that fails, or whose process dies (killed for memory, say), is an error
+    naming it; on any error, Ctrl-C or SIGTERM the other processes are stopped at once, and the
+    caller's temporary folder goes."""
     import multiprocessing
     import queue as queue_mod
 
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold torch's threads
-    with ctx.Manager() as manager, ctx.Pool(workers) as pool:
-        frames = manager.Queue()
-        results = [pool.apply_async(_record_job, (job, frames)) for job in jobs]
-        while not all(r.ready() for r in results):
+    messages = ctx.Queue()
+    waiting = list(enumerate(jobs))
+    running: dict[int, multiprocessing.process.BaseProcess] = {}
+    try:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                index, job = waiting.pop(0)
+                running[index] = ctx.Process(target=_record_job, args=(index, job, messages), daemon=True)
+                running[index].start()
             try:
-                advance(frames.get(timeout=0.1))
+                kind, index, value = messages.get(timeout=0.2)
             except queue_mod.Empty:
-                pass
-        while not frames.empty():
-            advance(frames.get())
-        for r in results:
-            r.get()  # re-raises a worker's error
+                # a process that exits cleanly has sent "done" first; one that died did not
+                for index, proc in running.items():
+                    if proc.exitcode not in (None, 0):
+                        raise TipsenseError(f"{jobs[index][1].name}: the process recording it died "
+                                            f"(exit code {proc.exitcode})")
+                continue
+            if kind == "frames":
+                advance(value)
+            elif kind == "done":
+                running.pop(index).join()
+            else:
+                raise TipsenseError(f"{jobs[index][1].name}: {value}")
+    finally:
+        for proc in running.values():
+            proc.terminate()
+        for proc in running.values():
+            proc.join()
 
 
 class _progress:
