@@ -163,8 +163,8 @@ _PROGRESS_BATCH = 32
 
 
 def _record_job(index: int, job, messages) -> None:
-    """One take, in a worker process (top level, so that it can be sent there); reports
-    ("frames", index, n), then ("done", index, None) or ("error", index, message)."""
+    """One take, in a worker process; reports ("frames", index, n), then ("done", index, None) or
+    ("error", index, message)."""
     try:
         job[0].mkdir()
         pending = [0]
@@ -182,44 +182,61 @@ def _record_job(index: int, job, messages) -> None:
         messages.put(("error", index, f"{type(e).__name__}: {e}"))
 
 
+def _record_worker(tasks, messages) -> None:
+    """A worker process (top level, so that it can be sent there): takes from ``tasks`` until None,
+    saying which take it starts and with which process id."""
+    while (item := tasks.get()) is not None:
+        messages.put(("start", item[0], os.getpid()))
+        _record_job(*item, messages)
+
+
 def _record_in_processes(jobs: list, workers: int, advance) -> None:
-    """Record the takes in at most ``workers`` processes at a time, feeding their frame counts to
-    ``advance``. A take that fails, or whose process dies (killed for memory, say), is an error
-    naming it; on any error, Ctrl-C or SIGTERM the other processes are stopped at once, and the
-    caller's temporary folder goes."""
+    """Record the takes in ``workers`` processes, feeding their frame counts to ``advance``. A take
+    that fails, or whose process dies (killed for memory, say), is an error naming it; on any
+    error, Ctrl-C or SIGTERM the other processes are stopped at once, and the caller's temporary
+    folder goes. (multiprocessing.Pool would wait for ever on a task whose worker was killed.)"""
     import multiprocessing
     import queue as queue_mod
 
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold torch's threads
-    messages = ctx.Queue()
-    waiting = list(enumerate(jobs))
-    running: dict[int, multiprocessing.process.BaseProcess] = {}
+    tasks, messages = ctx.Queue(), ctx.Queue()
+    for item in enumerate(jobs):
+        tasks.put(item)
+    for _ in range(workers):
+        tasks.put(None)
+    procs = [ctx.Process(target=_record_worker, args=(tasks, messages), daemon=True) for _ in range(workers)]
+    on = {}  # process id -> the take it is recording
+    done = 0
     try:
-        while waiting or running:
-            while waiting and len(running) < workers:
-                index, job = waiting.pop(0)
-                running[index] = ctx.Process(target=_record_job, args=(index, job, messages), daemon=True)
-                running[index].start()
+        for proc in procs:
+            proc.start()
+        while done < len(jobs):
+            # a worker exits cleanly only after its last take's "done"; one that was killed did not
+            for proc in procs:
+                if proc.exitcode not in (None, 0):
+                    name = jobs[on[proc.pid]][1].name if proc.pid in on else "a take"
+                    raise TipsenseError(f"{name}: the process recording it died (exit code {proc.exitcode})")
             try:
                 kind, index, value = messages.get(timeout=0.2)
             except queue_mod.Empty:
-                # a process that exits cleanly has sent "done" first; one that died did not
-                for index, proc in running.items():
-                    if proc.exitcode not in (None, 0):
-                        raise TipsenseError(f"{jobs[index][1].name}: the process recording it died "
-                                            f"(exit code {proc.exitcode})")
                 continue
-            if kind == "frames":
+            if kind == "start":
+                on[value] = index
+            elif kind == "frames":
                 advance(value)
             elif kind == "done":
-                running.pop(index).join()
+                done += 1
             else:
                 raise TipsenseError(f"{jobs[index][1].name}: {value}")
-    finally:
-        for proc in running.values():
-            proc.terminate()
-        for proc in running.values():
+        for proc in procs:
             proc.join()
+    finally:
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+        for proc in procs:
+            if proc.pid is not None:
+                proc.join()
 
 
 class _progress:
