@@ -59,11 +59,7 @@ def tipnet_step(data: Path):
     jitter = TS.make_jitter(0.2, rng)
     per_step = 8  # windows, train's default batch
     net.train()
-    ema = None
-    if TS.EMA_DECAY > 0:
-        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
-        ema = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(TS.EMA_DECAY), use_buffers=True)
+    ema = TS.weight_average(net)
 
     def step(i):
         items = [(int(rng.integers(len(takes))), int(rng.integers(0, len(takes[0].t) - TS.WINDOW))) for _ in range(per_step)]

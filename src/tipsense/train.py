@@ -213,7 +213,7 @@ def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
             raise InputError(p, "missing: --resume needs the checkpoint of an earlier run")
     state = read_json(cj, missing="--resume needs the checkpoint of an earlier run")
     tensors = load_file(str(cs))
-    model_state = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
+    model_state = _part(tensors, "model")
     opt_state: dict[int, dict[str, torch.Tensor]] = {}
     for k, v in tensors.items():
         if k.startswith("optim/"):
@@ -225,7 +225,11 @@ def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
 def load_checkpoint_part(run: Path, prefix: str) -> dict[str, torch.Tensor]:
     """The state of a module saved in the checkpoint under ``prefix`` (see _save_checkpoint's
     ``extra``); empty when the checkpoint has none."""
-    tensors = load_file(str(run / "checkpoint.safetensors"))
+    return _part(load_file(str(run / "checkpoint.safetensors")), prefix)
+
+
+def _part(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    """The tensors saved under ``prefix/``, with the prefix taken off their names."""
     return {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + "/")}
 
 

@@ -195,6 +195,16 @@ def drop_runs(valid: torch.Tensor, rng: np.random.Generator, *, start: int, long
     return out
 
 
+def weight_average(net):
+    """The running average of ``net``'s weights and BatchNorm statistics that training keeps
+    (EMA_DECAY; update it with ``update_parameters(net)`` after each step), or None when off."""
+    if EMA_DECAY <= 0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(EMA_DECAY), use_buffers=True)
+
+
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
                     servo_noise: bool = True, progress=None, task=None, ema=None) -> dict[str, float]:
     model.train()
@@ -332,14 +342,11 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
     batcher = Batcher(seq, takes, masks["train"], device)
-    ema = None
-    if EMA_DECAY > 0:
-        from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
+    ema = weight_average(net)
+    if ema is not None and resume:
         from .train import load_checkpoint_part
 
-        ema = AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(EMA_DECAY), use_buffers=True)
-        saved = load_checkpoint_part(out, "ema") if resume else {}
+        saved = load_checkpoint_part(out, "ema")
         if saved:  # a checkpoint of a run without the average starts one from its weights
             ema.load_state_dict(saved)
     meta = {
