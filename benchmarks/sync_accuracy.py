@@ -2,8 +2,10 @@
 
 Prepares a simulated study (one with truth/truth.json in each take, as `tipsense simulate`
 writes) into a temporary folder, or into --out, and prints each take's recovered mocap-to-host
-offset error (ms, prepare's `sessions.<take>.sync.truth_error_ms`) with the sync method used, then
-one JSON line last: the largest |error| and how many takes lie within the target (2 ms, issue 9).
+offset error (ms, prepare's `sessions.<take>.sync.truth_error_ms`) with the sync method used and
+the RMS distance of its labels from the true tip position (the labels' error, which the offset's
+error feeds; issue 11 asks under 0.2 mm), then one JSON line last: the largest |error|, how many
+takes lie within the target (2 ms, issue 9) and the largest label RMS.
 
     .venv/bin/python benchmarks/sync_accuracy.py STUDY [--out DIR]
 """
@@ -28,6 +30,24 @@ def take_errors(info: dict) -> dict[str, tuple[float | None, str]]:
     return out
 
 
+def label_rms_mm(dataset: Path, study: Path) -> dict[str, float]:
+    """Per take: RMS Euclidean distance (mm) of the valid frames' labels from the simulator's truth."""
+    import numpy as np
+    import pandas as pd
+
+    frames = pd.read_parquet(dataset / "frames.parquet")
+    out = {}
+    for sid, f in frames[frames["valid"]].groupby("session"):
+        truth_csv = study / sid / "truth" / "frames.csv"
+        if not truth_csv.is_file():
+            continue
+        truth = pd.read_csv(truth_csv)
+        both = f.merge(truth, on=["camera", "frame_index"], suffixes=("", "_true"))
+        d = both[["x", "y", "z"]].to_numpy() - both[["x_true", "y_true", "z_true"]].to_numpy()
+        out[str(sid)] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("study", type=Path, help="simulated study folder (takes with truth/)")
@@ -41,15 +61,19 @@ def main() -> None:
         out = args.out or Path(tmp) / "ds"
         prepare_dataset([args.study], out, size=(w, h), progress=False)
         info = json.loads((out / "meta" / "info.json").read_text(encoding="utf-8"))
+        labels = label_rms_mm(out, args.study)
     errs = take_errors(info)
     for sid, (e, method) in errs.items():
-        print(f"{sid}: {'no truth' if e is None else f'{e:+.1f} ms'} ({method})")
+        lab = f", labels {labels[sid]:.3f} mm RMS from the truth" if sid in labels else ""
+        print(f"{sid}: {'no truth' if e is None else f'{e:+.1f} ms'} ({method}){lab}")
     known = [abs(e) for e, _ in errs.values() if e is not None]
     if not known:
         sys.exit(f"{args.study}: no take has truth/truth.json; nothing to compare with")
     print(json.dumps({"study": str(args.study), "takes": len(known), "max_abs_error_ms": round(max(known), 2),
                       "within_2ms": sum(e <= TARGET_MS for e in known),
-                      "errors_ms": {sid: None if e is None else round(e, 2) for sid, (e, _) in errs.items()}}))
+                      "errors_ms": {sid: None if e is None else round(e, 2) for sid, (e, _) in errs.items()},
+                      "max_label_rms_mm": round(max(labels.values()), 3) if labels else None,
+                      "label_rms_mm": {sid: round(v, 3) for sid, v in labels.items()}}))
 
 
 if __name__ == "__main__":

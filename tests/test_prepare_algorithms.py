@@ -197,3 +197,20 @@ def test_base_jitter_is_not_movement_but_a_bump_is():
     bumped = bp.copy()
     bumped[n // 2:, 0] += 1.0
     assert not clean.base_pose_from_body(bumped, bq).static
+
+
+def test_resampled_labels_follow_a_quick_push():
+    # A hand push: the tip moves 10 mm out and back within 0.3 s (a raised cosine), recorded at
+    # 60 Hz. After the seed's smoothing and subsampling by 2 the kept samples are 33 ms apart; a
+    # straight line between them cuts the push's corners by up to 0.44 mm, the cubic does not.
+    def push(x):
+        ph = np.clip((x - 1.0) / 0.3, 0, 1)
+        return 10 * (0.5 - 0.5 * np.cos(2 * np.pi * ph))
+
+    t = np.arange(0, 3, 1 / 60)
+    pos = np.stack([push(t), np.zeros_like(t), np.full_like(t, 100.0)], axis=1)
+    segs = clean.smooth_segments(t, pos, np.tile([0, 0, 0, 1.0], (t.size, 1)))
+    frames = np.arange(0.5, 2.5, 1 / 30) + 0.0123  # camera frames at their own phase
+    p, _, inside = clean.resample(frames, segs)
+    assert inside.all()
+    assert np.abs(p[:, 0] - push(frames)).max() < 0.25  # what is left is the 3-tap smoothing

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import Akima1DInterpolator
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -177,8 +178,17 @@ def smooth_segments(t: np.ndarray, pos: np.ndarray, quat: np.ndarray, *, sigma: 
     return out
 
 
+# Positions between the kept samples: Akima's piecewise cubic. After subsampling the samples are
+# 33 ms apart, and a line between them cuts the corners of a quick push (a 0.3 s hand push on the
+# twin: labels 0.19 mm RMS from the truth with lines, 0.12 mm with Akima, whose cubic stays
+# local and does not ring; a natural cubic spline was as good there but added noise on slow takes,
+# 0.088 -> 0.097 mm on a free one, where Akima gives 0.093).
+AKIMA_MIN_SAMPLES = 5
+
+
 def resample(frame_t: np.ndarray, segments: list[Segment]):
-    """Pose at each frame's (mocap-clock) time: linear for position, SLERP for orientation.
+    """Pose at each frame's (mocap-clock) time: Akima's cubic for position (linear on stretches
+    of fewer than AKIMA_MIN_SAMPLES samples), SLERP for orientation.
 
     Returns (pos (N,3), quat (N,4), inside (N,) bool); frames outside every stretch get NaN.
     """
@@ -191,7 +201,10 @@ def resample(frame_t: np.ndarray, segments: list[Segment]):
         if not m.any():
             continue
         tt = frame_t[m]
-        p[m] = np.stack([np.interp(tt, s.t, s.p[:, c]) for c in range(3)], axis=1)
+        if s.t.size >= AKIMA_MIN_SAMPLES:
+            p[m] = Akima1DInterpolator(s.t, s.p, axis=0)(tt)
+        else:
+            p[m] = np.stack([np.interp(tt, s.t, s.p[:, c]) for c in range(3)], axis=1)
         q[m] = Slerp(s.t, Rotation.from_quat(s.q))(tt).as_quat()
         inside |= m
     return p, q, inside

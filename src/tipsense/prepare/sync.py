@@ -470,7 +470,15 @@ def undo_held_pixels(t: np.ndarray, thumbs: np.ndarray) -> np.ndarray:
     return out.reshape(np.shape(thumbs))
 
 
-def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
+# Image features for the refinement: this many leading principal components of the thumbnails.
+# Twelve described the tube's overall bend but not how a load reshapes it, so frames of a push
+# found look-alikes of another shape and the residual's minimum moved: push takes' rms error was
+# 5.1 ms with 12 components, 1.3 ms with 64 (44 simulated takes of four studies; see
+# docs/twin.md, "Sync accuracy").
+REFINE_FEATURES = 64
+
+
+def image_features(thumbs: np.ndarray, k: int = REFINE_FEATURES) -> np.ndarray:
     """Low-dimensional image features: the leading principal components of the thumbnails.
 
     A randomised SVD with a fixed seed (deterministic, and O(N*D*k) instead of a full SVD's
@@ -489,7 +497,7 @@ def image_features(thumbs: np.ndarray, k: int = 12) -> np.ndarray:
 class Refinement:
     offset_s: float
     grid_s: np.ndarray
-    residual: np.ndarray
+    residual: np.ndarray  # the ensemble's residual per candidate offset (sum of members / their minimum)
     sharpness: float  # (edge residual - minimum) / minimum: how clearly the curve has a minimum; 0 if none inside
     n_frames: int
 
@@ -497,7 +505,6 @@ class Refinement:
 # Neighbours in image space that vote on a frame's pose, and how far apart in time a neighbour
 # must be (a frame's own temporal neighbours look alike and move alike for any offset, so they
 # say nothing about it).
-REFINE_K = 5
 REFINE_MIN_DT_S = 0.3
 # Mocap samples are smoothed (Gaussian, this many samples) before the refinement interpolates
 # them. Linear interpolation between noisy samples has noise variance (w^2 + (1-w)^2) sigma^2:
@@ -507,13 +514,19 @@ REFINE_MIN_DT_S = 0.3
 # to do with the images. Smoothed samples carry correlated noise, and the term no longer depends
 # on the phase. The kernel is symmetric, so it shifts nothing in time.
 REFINE_SMOOTH_SAMPLES = 2.0
-# The residual is a trimmed sum (least trimmed squares): at each candidate offset the worst 30 % of
-# the frames are left out. Frames of a pose the take visits once (a push, a contact's peak) have
+# The residual is a trimmed sum (least trimmed squares): at each candidate offset the worst share
+# of the frames is left out. Frames of a pose the take visits once (a push, a contact's peak) have
 # no true look-alike; their nearest neighbours stand for other poses, and their large errors
-# steered the whole sum. On 50 simulated takes (the demo's study, two 15-take mixes, and the
-# demo's study with a sync sweep) the plain sum gave |error| <= 2 ms on 24 and a worst take of
-# 18.8 ms, the trimmed one 32 and 8.9 ms (rms 5.1 -> 3.0 ms).
-REFINE_TRIM = 0.3
+# steered the whole sum (trimming 30 % took 50 simulated takes from 24 to 32 within 2 ms).
+# No single choice of neighbours and trim is right for every take: moving either one moved a
+# take's minimum by 2-16 ms, in no consistent direction (the residual near its minimum is shallow
+# and bumpy). So the refinement asks an ensemble: every pair of these neighbour counts and trimmed
+# shares gives a residual curve, each is divided by its own minimum (so each member weighs alike)
+# and their sum is minimised. On 44 simulated takes (the demo's study, its seed-1 twin and two
+# 12-take mixes): one member (5 neighbours, 30 %) 39 within 2 ms, worst 5.3 ms, rms 1.27 ms; the
+# ensemble 42, worst 3.0 ms, rms 0.86 ms.
+REFINE_KS = (3, 4, 5, 6, 8)
+REFINE_TRIMS = (0.2, 0.3, 0.4, 0.5)
 
 
 def _smooth_runs(t: np.ndarray, p: np.ndarray, tracked: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -526,6 +539,25 @@ def _smooth_runs(t: np.ndarray, p: np.ndarray, tracked: np.ndarray, sigma: float
         if b - a > 1:
             out[a:b] = gaussian_filter1d(out[a:b], sigma, axis=0, mode="nearest")
     return t[tracked], out[tracked]
+
+
+def _far_neighbours(features: np.ndarray, t: np.ndarray) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per neighbour count K of REFINE_KS: (frames that have K look-alikes from other moments of
+    the take, those look-alikes' indices (frames, K)); counts with fewer than 30 such frames are left out."""
+    from scipy.spatial import cKDTree
+
+    k_max = max(REFINE_KS)
+    kq = min(t.size, 8 * k_max + 1)
+    _, nb = cKDTree(features).query(features, k=kq)
+    far = np.abs(t[nb] - t[:, None]) >= REFINE_MIN_DT_S
+    rank = np.cumsum(far, axis=1)
+    out = {}
+    for k in REFINE_KS:
+        pick = far & (rank <= k)  # the first k far-enough neighbours of each frame
+        rows = np.flatnonzero(pick.sum(axis=1) == k)
+        if rows.size >= 30:
+            out[k] = (rows, nb[rows][pick[rows]].reshape(-1, k))
+    return out
 
 
 def refine_offset(
@@ -544,19 +576,18 @@ def refine_offset(
     same pose. For each frame we take its nearest neighbours in image-feature space among frames
     from other moments of the take (another pass through the same pose, often moving the other
     way); a wrong offset pairs every image with a pose shifted along its own velocity, which
-    makes look-alike frames disagree. The residual is the leave-one-out nearest-neighbour
+    makes look-alike frames disagree. A residual is the leave-one-out nearest-neighbour
     prediction error of the tip position (interpolated at each frame's mocap time), summed over
-    the frames of both cameras but the worst REFINE_TRIM of them at each offset. It assumes
-    nothing about how the image depends on pose, only that it does.
+    the frames of both cameras but the worst share of them at each offset; the refinement
+    minimises the ensemble of those residuals over REFINE_KS x REFINE_TRIMS. It assumes nothing
+    about how the image depends on pose, only that it does.
     Returns None when too few usable frames.
     """
-    from scipy.spatial import cKDTree
-
     grid = offset0 + np.arange(-window_s, window_s + step_s / 2, step_s)
     tracked = np.all(np.isfinite(tip_pos), axis=1)
     mt, tp = _smooth_runs(mocap_t, tip_pos, tracked, REFINE_SMOOTH_SAMPLES)  # once (hot loop below)
-    per_frame = []  # (grid, frames) squared errors of each camera's usable frames
-    used = 0
+    per_k: dict[int, list[np.ndarray]] = {}  # neighbour count -> per camera (grid, frames) squared errors
+    frames = 0
     for th, f in zip(frame_t_host, features):
         # Only frames whose mocap samples are tracked over the whole search window, so every
         # candidate offset is judged on the same frames.
@@ -564,29 +595,29 @@ def refine_offset(
         ok &= _tracked_between(mocap_t, tracked, th - grid[-1], th - grid[0])
         if ok.sum() < 30:
             continue
-        th_ok, f_ok = th[ok], f[ok]
-        kq = min(th_ok.size, 8 * REFINE_K + 1)
-        _, nb = cKDTree(f_ok).query(f_ok, k=kq)
-        far = np.abs(th_ok[nb] - th_ok[:, None]) >= REFINE_MIN_DT_S
-        # The first REFINE_K far-enough neighbours of each frame (frames without enough drop out).
-        pick = far & (np.cumsum(far, axis=1) <= REFINE_K)
-        rows = pick.sum(axis=1) == REFINE_K
-        if rows.sum() < 30:
+        th_ok = th[ok]
+        members = _far_neighbours(f[ok], th_ok)
+        if not members:
             continue
-        nb_idx = nb[rows][pick[rows]].reshape(-1, REFINE_K)
-        err = np.empty((grid.size, int(rows.sum())))
+        frames += max(rows.size for rows, _ in members.values())
+        errs = {k: np.empty((grid.size, rows.size)) for k, (rows, _) in members.items()}
         for g, o in enumerate(grid):
-            tm = th_ok - o
-            p = np.stack([np.interp(tm, mt, tp[:, c]) for c in range(3)], axis=1)
-            err[g] = np.sum((p[rows] - p[nb_idx].mean(axis=1)) ** 2, axis=1)
-        per_frame.append(err)
-        used += int(rows.sum())
-    if used == 0:
+            p = np.stack([np.interp(th_ok - o, mt, tp[:, c]) for c in range(3)], axis=1)
+            for k, (rows, nb_idx) in members.items():
+                errs[k][g] = np.sum((p[rows] - p[nb_idx].mean(axis=1)) ** 2, axis=1)
+        for k, e in errs.items():
+            per_k.setdefault(k, []).append(e)
+    if not per_k:
         return None
-    err = np.concatenate(per_frame, axis=1)
-    keep = max(1, int(round(err.shape[1] * (1.0 - REFINE_TRIM))))
-    total = np.partition(err, keep - 1, axis=1)[:, :keep].sum(axis=1)
-    if total.max() <= 0:
+    total = np.zeros(grid.size)
+    for parts in per_k.values():
+        err = np.concatenate(parts, axis=1)
+        for trim in REFINE_TRIMS:
+            keep = max(1, int(round(err.shape[1] * (1.0 - trim))))
+            member = np.partition(err, keep - 1, axis=1)[:, :keep].sum(axis=1)
+            if member.max() > 0:  # all zero: nothing moved, the member says nothing
+                total += member / max(member.min(), 1e-12 * member.max())
+    if not total.any():
         return None
     g = int(np.argmin(total))
     best = float(grid[g])
@@ -602,7 +633,7 @@ def refine_offset(
         # The residual is still falling at the end of the window: no minimum inside it, so the
         # curve says nothing about where in the window the offset is (the flash estimate stands).
         sharp = 0.0
-    return Refinement(offset_s=best, grid_s=grid, residual=total, sharpness=sharp, n_frames=used)
+    return Refinement(offset_s=best, grid_s=grid, residual=total, sharpness=sharp, n_frames=frames)
 
 
 def _tracked_between(t: np.ndarray, tracked: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
