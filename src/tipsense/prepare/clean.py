@@ -179,10 +179,11 @@ def smooth_segments(t: np.ndarray, pos: np.ndarray, quat: np.ndarray, *, sigma: 
 
 
 # Positions between the kept samples: Akima's piecewise cubic. After subsampling the samples are
-# 33 ms apart, and a line between them cuts the corners of a quick push (a 0.3 s hand push on the
-# twin: labels 0.19 mm RMS from the truth with lines, 0.12 mm with Akima, whose cubic stays
-# local and does not ring; a natural cubic spline was as good there but added noise on slow takes,
-# 0.088 -> 0.097 mm on a free one, where Akima gives 0.093).
+# 33 ms apart, and a line between them cuts the corners of a quick push (the demo study's push take
+# s003, prepared at the true offset: labels 0.211 mm RMS from the truth with lines, 0.135 mm with
+# Akima, whose cubic stays local and does not ring). A natural cubic spline was as good on pushes
+# but passes more mocap noise on slow takes (a free take's truth with 0.1 mm of noise added:
+# lines 0.088, spline 0.097, Akima 0.093 mm).
 AKIMA_MIN_SAMPLES = 5
 
 

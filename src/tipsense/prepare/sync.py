@@ -524,7 +524,7 @@ REFINE_SMOOTH_SAMPLES = 2.0
 # shares gives a residual curve, each is divided by its own minimum (so each member weighs alike)
 # and their sum is minimised. On 44 simulated takes (the demo's study, its seed-1 twin and two
 # 12-take mixes): one member (5 neighbours, 30 %) 39 within 2 ms, worst 5.3 ms, rms 1.27 ms; the
-# ensemble 42, worst 3.0 ms, rms 0.86 ms.
+# ensemble 42, worst 2.9 ms, rms 0.85 ms.
 REFINE_KS = (3, 4, 5, 6, 8)
 REFINE_TRIMS = (0.2, 0.3, 0.4, 0.5)
 
