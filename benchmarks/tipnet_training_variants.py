@@ -46,6 +46,8 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "ema-0.97": ({}, {"EMA_DECAY": 0.97}),
     "axis-weight-0.5": ({}, {"AXIS_WEIGHT_POWER": 0.5}),
     "axis-weight-1": ({}, {"AXIS_WEIGHT_POWER": 1.0}),  # the position loss in mm², as judged
+    "no-temporal": ({"temporal": "none"}, {}),  # each frame alone (still both cameras and the servo)
+    "one-camera": ({"cameras": ["cam0"]}, {}),
 }
 
 
