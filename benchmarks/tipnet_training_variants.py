@@ -48,6 +48,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "axis-weight-1": ({}, {"AXIS_WEIGHT_POWER": 1.0}),  # the position loss in mm², as judged
     "no-temporal": ({"temporal": "none"}, {}),  # each frame alone (still both cameras and the servo)
     "one-camera": ({"cameras": ["cam0"]}, {}),
+    "no-servo": ({"servo": False}, {}),  # the vision-only variant (`train --no-servo`)
 }
 
 
