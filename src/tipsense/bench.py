@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from .cpu import usable_cores
 from .estimator import BACKENDS, TipEstimator
 from .preprocess import RESIZE_NAME
 
@@ -48,7 +49,7 @@ def machine() -> dict[str, Any]:
     info = {
         "cpu": cpu,
         "cpu_count": os.cpu_count(),
-        "threads_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "threads_usable": usable_cores(),
         "platform": platform.platform(),
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -341,7 +342,7 @@ def run_bench(
     for b in backends:
         if b not in BACKENDS:
             raise TipsenseError(f"unknown backend {b!r}; choose one of {', '.join(BACKENDS)}")
-    n_cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    n_cores = usable_cores()
     threads = threads or list(range(1, n_cores + 1))
     devices = devices or (["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"])
     torch_threads = torch.get_num_threads()

@@ -205,8 +205,10 @@ def _save_checkpoint(run: Path, model: nn.Module, optimizer, state: dict[str, An
     write_text_atomic(run / "checkpoint.json", json.dumps({**state, "param_groups": opt["param_groups"]}, indent=2) + "\n")
 
 
-def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, Any]]:
-    """(model state, optimizer state dict, training state) from a run folder."""
+def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, Any],
+                                         dict[str, dict[str, torch.Tensor]]]:
+    """(model state, optimizer state dict, training state, the ``extra`` modules' states by their
+    prefix, see _save_checkpoint) from a run folder, read once."""
     cj, cs = run / "checkpoint.json", run / "checkpoint.safetensors"
     for p in (cj, cs):
         if not p.is_file():
@@ -219,13 +221,9 @@ def _load_checkpoint(run: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]
         if k.startswith("optim/"):
             _, pid, name = k.split("/", 2)
             opt_state.setdefault(int(pid), {})[name] = v
-    return model_state, {"state": opt_state, "param_groups": state.pop("param_groups")}, state
-
-
-def load_checkpoint_part(run: Path, prefix: str) -> dict[str, torch.Tensor]:
-    """The state of a module saved in the checkpoint under ``prefix`` (see _save_checkpoint's
-    ``extra``); empty when the checkpoint has none."""
-    return _part(load_file(str(run / "checkpoint.safetensors")), prefix)
+    extra = {k.split("/", 1)[0] for k in tensors} - {"model", "optim"}
+    return (model_state, {"state": opt_state, "param_groups": state.pop("param_groups")}, state,
+            {prefix: _part(tensors, prefix) for prefix in extra})
 
 
 def _part(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
@@ -413,7 +411,7 @@ def _fit(dataset, work: Path | None, out: Path, *, model, split, jitter, normali
     config = dict(model=model.lower(), split=split, jitter=float(jitter), normalize=bool(normalize), epochs=epochs,
                   seed=seed, camera=camera, batch_size=batch_size, lr=lr, patience=patience)
     if resume:
-        model_state, opt_state, state = _load_checkpoint(out)
+        model_state, opt_state, state, _ = _load_checkpoint(out)
         config = {**state["config"], "epochs": epochs, "patience": patience}
         ds = D.open_dataset(dataset, camera=config["camera"])
         if state["dataset"]["fingerprint"] != ds.fingerprint:

@@ -304,7 +304,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         raise TipsenseError(f"{config['model']} trains in one process (its windows are not sharded over ranks "
                             "yet); run `tipsense train` without torchrun")
     if resume:
-        model_state, opt_state, state = _load_checkpoint(out)
+        model_state, opt_state, state, saved_parts = _load_checkpoint(out)
         config = {**state["config"], "epochs": config["epochs"], "patience": config["patience"]}
     seq = S.open_sequences(dataset, config["cameras"])
     ds = D.open_dataset(dataset, camera=config["cameras"][0])  # the same split machinery as every model
@@ -343,12 +343,8 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
     batcher = Batcher(seq, takes, masks["train"], device)
     ema = weight_average(net)
-    if ema is not None and resume:
-        from .train import load_checkpoint_part
-
-        saved = load_checkpoint_part(out, "ema")
-        if saved:  # a checkpoint of a run without the average starts one from its weights
-            ema.load_state_dict(saved)
+    if ema is not None and resume and "ema" in saved_parts:
+        ema.load_state_dict(saved_parts["ema"])  # a checkpoint without the average starts one from its weights
     meta = {
         "architecture": config["model"],
         "arch": arch,

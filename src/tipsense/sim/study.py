@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..cpu import usable_cores
 from ..errors import TipsenseError
 from ..fsutil import atomic_dir
 from .kinematics import draw_build
@@ -130,7 +131,7 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
 
     with atomic_dir(out) as tmp, _progress(progress, total_frames) as advance:
         jobs = [(tmp / plan.name, plan, build, (w, h), rng) for plan, build, rng in plans]
-        n_workers = min(len(jobs), _cores() if workers is None else max(1, int(workers)))
+        n_workers = min(len(jobs), usable_cores() if workers is None else max(1, int(workers)))
         if n_workers == 1:
             for job in jobs:
                 job[0].mkdir()
@@ -148,13 +149,6 @@ def simulate_study(out, *, trajectories: int, seconds: float, marker: bool = Tru
         }
         (tmp / "study.json").write_text(json.dumps(study, indent=2) + "\n", encoding="utf-8")
     return [out / n for n in names]
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 # A worker reports its frames to the progress bar in batches: one message per frame would cost
