@@ -126,7 +126,7 @@ TIPNET_EPOCHS = 60
 
 
 def luma_clip(path: Path, size: tuple[int, int] = TIPNET_INPUT) -> np.ndarray:
-    """(n, h, w) uint8: the clip's decoded frames through TipNet's preprocessing (swscale area grey)."""
+    """(n, h, w) uint8: the clip's decoded frames through TipNet's preprocessing (the box-reduced luma plane)."""
     from tipsense.preprocess import luma_small
 
     with av.open(str(path)) as c:

@@ -144,7 +144,7 @@ def test_tipnet_graph_is_one_static_step_with_explicit_state(tipnet_luma, tmp_pa
     assert props["tipsense.cameras"] == "cam0,cam1" and props["tipsense.input_format"] == "gray"
     assert (props["tipsense.input_width"], props["tipsense.input_height"]) == (str(w), str(h))
     assert props["tipsense.servo_used"] == "true" and props["tipsense.state_size"] == "64"
-    assert props["tipsense.input_dtype"] == "uint8" and props["tipsense.resize"] == "swscale-area-gray"
+    assert props["tipsense.input_dtype"] == "uint8" and props["tipsense.resize"] == "box-mean-luma"
     assert json.loads(props["tipsense.model_json"])["arch"]["cameras"] == 2
 
     # Vision only, one camera: no servo input; --float-input (TensorRT < 8.5): float32 frames.

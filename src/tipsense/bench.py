@@ -259,7 +259,7 @@ class _Feed:
 
 def _handed(est: TipEstimator) -> str:
     if est.is_sequence:
-        return "av.VideoFrame per camera (luma read by swscale, no RGB conversion)"
+        return "av.VideoFrame per camera (its luma plane box-reduced in place, no RGB conversion)"
     return "RGB uint8 array (the YUV -> RGB conversion is counted in decode)"
 
 

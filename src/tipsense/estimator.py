@@ -7,7 +7,7 @@
 
 TipNet (the default, a sequence model) reads one frame per camera it was trained with, plus the
 servo angle when it used one, and keeps its recent-past state between calls. A frame is the
-decoder's ``av.VideoFrame`` (fast path: its luma plane is area-reduced by swscale, no RGB
+decoder's ``av.VideoFrame`` (fast path: its luma plane is box-reduced in place, no RGB
 conversion, exactly as ``prepare`` built the training cache) or a numpy uint8 array (RGB HxWx3, or
 grey HxW; RGB is converted to luma first, which is slower and not bit-identical to the decoder's
 luma). Position comes in mm, the orientation as a quaternion (qx, qy, qz, qw).
@@ -211,23 +211,44 @@ class _OrtStep:
                                     "tipsense? export the model folder again)")
         self.float_frames = inputs[0].type == "tensor(float)"  # exported with --float-input
         self.state_size = io_["state_size"]
-        self._servo = np.zeros((1, 1), np.float32)
-        self._valid = {True: np.ones(1, np.float32), False: np.zeros(1, np.float32)}
+        # Every input and output lives in a buffer of its own, bound to the session once: a call
+        # copies the frames in and runs, with no per-call conversion of six outputs to new arrays
+        # (9 us of a 0.17 ms run). A GPU session takes plain run() calls, which copy as they must.
+        shapes = {i.name: i.shape for i in inputs}
+        self._in = {FRAMES_NAME: np.zeros(shapes[FRAMES_NAME], np.float32 if self.float_frames else np.uint8),
+                    SERVO_NAME: np.zeros((1, 1), np.float32), STATE_IN_NAME: np.zeros((1, self.state_size), np.float32),
+                    VALID_NAME: np.ones(1, np.float32)}
+        if not io_["servo"]:
+            del self._in[SERVO_NAME]
+        self._out = {o.name: np.zeros(o.shape, np.float32) for o in self.session.get_outputs()}
+        self._binding = None
+        if not device.startswith("cuda"):
+            self._binding = self.session.io_binding()
+            for name, buf in self._in.items():
+                self._binding.bind_cpu_input(name, buf)
+            for name, buf in self._out.items():
+                self._binding.bind_output(name, "cpu", 0, buf.dtype, list(buf.shape), buf.ctypes.data)
 
     def initial_state(self) -> np.ndarray:
         return np.zeros((1, self.state_size), np.float32)
 
     def step(self, frames: np.ndarray, servo: float | None, state: np.ndarray, valid: bool):
         f_name, s_name, h_name, v_name = self.names
-        feed = {f_name: frames.astype(np.float32) if self.float_frames else frames, h_name: state,
-                v_name: self._valid[valid]}
+        np.copyto(self._in[f_name], frames, casting="unsafe")
+        np.copyto(self._in[h_name], state)
+        self._in[v_name][0] = 1.0 if valid else 0.0
         if servo is not None:
-            self._servo[0, 0] = servo
-            feed[s_name] = self._servo
-        pos, rot, h, sig, sig_r, nov = self.session.run(self.outputs, feed)
-        return pos[0].astype(np.float64), rot[0], h, sig[0].astype(np.float64), float(sig_r[0]), float(nov[0])
+            self._in[s_name][0, 0] = servo
+        if self._binding is not None:
+            self.session.run_with_iobinding(self._binding)
+            pos, rot, h, sig, sig_r, nov = (self._out[name] for name in self.outputs)
+            h = h.copy()  # the caller keeps the state; the bound buffer is overwritten by the next call
+        else:
+            pos, rot, h, sig, sig_r, nov = self.session.run(self.outputs, self._in)
+        return pos[0].astype(np.float64), rot[0].copy(), h, sig[0].astype(np.float64), float(sig_r[0]), float(nov[0])
 
     def close(self) -> None:
+        self._binding = None
         self.session = None
 
 
@@ -254,6 +275,7 @@ class TipEstimator:
             self.cameras: list[str] = io_["cameras"]
             self.uses_servo: bool = io_["servo"]
             self.has_orientation: bool = io_["orientation"]
+            self.luma_method: str = io_["resize"]  # the reduction the model's training frames went through
             self._frames = np.zeros((1, len(self.cameras), self.input_size[1], self.input_size[0]), np.uint8)
             self._previous: np.ndarray | None = None  # the last frames, for the frozen check
             self._previous_sums: np.ndarray | None = None  # and their pixel sums
@@ -393,7 +415,7 @@ class TipEstimator:
             raise InputError(None, f"camera {self.cameras[k]}: a frame must be an av.VideoFrame or a numpy uint8 "
                                    f"array, got {type(frame).__name__}")
         try:
-            self._frames[0, k] = luma_small(frame, self.input_size)
+            self._frames[0, k] = luma_small(frame, self.input_size, self.luma_method)
         except InputError as e:
             raise InputError(None, f"camera {self.cameras[k]}: {e.message}") from None
 

@@ -13,6 +13,7 @@ import torch
 from . import data as D
 from .errors import InputError
 from .metrics import prediction_metrics
+from .export import sequence_io
 from .models import is_sequence, load_model
 from .train import model_inputs
 
@@ -108,6 +109,11 @@ def predict_sequences(run: Path, model, meta: dict, data: Path, *, split: str, d
         raise InputError(seq.path / "cache" / "luma.npy",
                          f"frames are {seq.luma_size[0]}x{seq.luma_size[1]}, the model wants "
                          f"{meta['input']['width']}x{meta['input']['height']}")
+    model_luma = sequence_io(meta)["resize"]
+    if seq.luma_resize != model_luma:
+        raise InputError(seq.path / "meta" / "info.json",
+                         f"the luma cache was reduced by {seq.luma_resize!r}, the model was trained on {model_luma!r} "
+                         "frames: prepare the recordings again with this tipsense, or use the dataset it was trained on")
     if model.use_servo and not seq.has_servo:
         raise InputError(seq.path / "frames.parquet", "the model uses the servo angle but the dataset has no servo_deg")
     split_obj = None

@@ -33,7 +33,7 @@ from torch import nn
 
 from .errors import InputError, TipsenseError
 from .fsutil import atomic_file
-from .preprocess import LUMA_NAME, RESIZE_NAME, normalize
+from .preprocess import LEGACY_LUMA_NAME, LUMA_NAMES, RESIZE_NAME, normalize
 
 OPSET = 13
 ONNX_SCHEMA = "tipsense.onnx/1"
@@ -102,12 +102,16 @@ def sequence_io(meta: dict[str, Any]) -> dict[str, Any]:
     cameras = list(inp.get("cameras") or [inp.get("camera", "cam0")])
     if len(cameras) != int(arch.get("cameras", len(cameras))):
         raise InputError(None, f"model.json: input.cameras {cameras} but arch.cameras {arch.get('cameras')}")
+    resize = str(inp.get("resize", LEGACY_LUMA_NAME))  # a model.json without it predates the box reduction
+    if resize not in LUMA_NAMES:
+        raise InputError(None, f"model.json: input.resize {resize!r} is none of {', '.join(LUMA_NAMES)} (a model "
+                               "written by a newer tipsense?)")
     return {
         "cameras": cameras,
         "width": int(inp["width"]),
         "height": int(inp["height"]),
         "format": str(inp.get("format", "gray")),
-        "resize": str(inp.get("resize", LUMA_NAME)),
+        "resize": resize,
         "servo": bool((meta.get("servo") or {}).get("used", arch.get("servo", False))),
         "state_size": int((meta.get("state") or {}).get("size", arch.get("hidden", 64))),
         "orientation": bool(arch.get("orientation", True)),

@@ -56,6 +56,13 @@ class SequenceData:
         return int(self.luma.shape[2]), int(self.luma.shape[1])
 
     @property
+    def luma_resize(self) -> str:
+        """How prepare reduced the frames to the luma cache (a name of preprocess.LUMA_NAMES)."""
+        from .preprocess import LEGACY_LUMA_NAME
+
+        return str(self.info.get("luma_size", {}).get("resize", LEGACY_LUMA_NAME))
+
+    @property
     def has_servo(self) -> bool:
         return all(tk.servo is not None and np.isfinite(tk.servo).any() for tk in self.takes.values())
 

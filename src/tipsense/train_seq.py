@@ -25,7 +25,6 @@ from . import sequences as S
 from .errors import InputError, TipsenseError
 from .fsutil import write_text_atomic
 from .models import build_model
-from .preprocess import LUMA_NAME
 from .validity import COAST_FRAMES
 
 # Windows of 32 frames (1.1 s at 30 fps): long enough to see the servo's lag and the finger's
@@ -349,7 +348,9 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         "architecture": config["model"],
         "arch": arch,
         "input": {"width": seq.luma_size[0], "height": seq.luma_size[1], "camera": config["cameras"][0],
-                  "cameras": list(config["cameras"]), "format": "gray", "resize": LUMA_NAME,
+                  "cameras": list(config["cameras"]), "format": "gray",
+                  # the reduction that made the dataset's luma cache: the estimator applies the same
+                  "resize": seq.luma_resize,
                   "factor": seq.info.get("luma_size", {}).get("factor")},
         # the training frames' pixel statistics; with arch input_norm "image" (per_image) the network
         # standardises each image on its own instead

@@ -149,23 +149,26 @@ def check_moment(frames: np.ndarray, previous: np.ndarray | None, checks: FrameC
     each kind over all cameras, no clipped-pixel count where no pixel reaches CLIPPED, and no
     comparison with the previous frames where their sums differ."""
     flat = frames.reshape(frames.shape[0], -1)
-    sums = flat.sum(axis=1, dtype=np.uint64)
-    mean = sums / flat.shape[1]
-    hi, lo = flat.max(axis=1), flat.min(axis=1)
-    lit = (mean >= checks.dark_mean) & (mean <= checks.flash_mean)
-    if ((hi.astype(np.int16) - lo <= checks.flat_range) & lit).any():
+    n = flat.shape[1]
+    sums = flat.sum(axis=1, dtype=np.uint32 if n < 2**24 else np.uint64)  # uint32: half the time, no overflow
+    # Python numbers from here on: a numpy operation on an array of two cameras costs a microsecond
+    # of overhead whatever it computes, and these rules would take twenty of them.
+    means = [float(s) / n for s in sums.tolist()]
+    highs, lows = flat.max(axis=1).tolist(), flat.min(axis=1).tolist()
+    c = checks
+    if any(hi - lo <= c.flat_range and c.dark_mean <= m <= c.flash_mean for hi, lo, m in zip(highs, lows, means)):
         return "corrupt", sums
-    if (mean > checks.flash_mean).any():
+    if max(means) > c.flash_mean:
         return "flash", sums
-    if (hi >= CLIPPED).any() and (np.count_nonzero(flat >= CLIPPED, axis=1) / flat.shape[1] > checks.saturated_share).any():
+    if max(highs) >= CLIPPED and max(np.count_nonzero(flat >= CLIPPED, axis=1).tolist()) / n > c.saturated_share:
         return "saturated", sums
-    if (mean < checks.dark_mean).any():
+    if min(means) < c.dark_mean:
         return "dark", sums
     if previous is not None:
-        before = previous.reshape(previous.shape[0], -1).sum(axis=1, dtype=np.uint64) if previous_sums is None \
+        before = previous.reshape(previous.shape[0], -1).sum(axis=1, dtype=sums.dtype) if previous_sums is None \
             else previous_sums
-        same = sums == before
-        if same.any() and any(np.array_equal(frames[k], previous[k]) for k in np.flatnonzero(same)):
+        same = [k for k, (a, b) in enumerate(zip(sums.tolist(), before.tolist())) if a == b]
+        if same and any(np.array_equal(frames[k], previous[k]) for k in same):
             return "frozen", sums
     return None, sums
 

@@ -5,7 +5,7 @@ image as the finger bends: the answer is *where* the bright base sits in the ima
 texture it has. So TipNet
 
 - reads a small grey image per camera: the decoder's luma plane reduced by an integer factor with
-  an area filter (FFmpeg's swscale, 0.08-0.12 ms for 480x360 -> 120x90; see ``preprocess.luma_small``)
+  a box filter (read in place, 0.06 ms for 480x360 -> 120x90; see ``preprocess.luma_small``)
   instead of an antialiased colour resize to 224x224 (the seed's 0.3 ms resize alone cost as much
   as the whole of TipNet);
 - standardises the pixels with the training frames' statistics, or (``input_norm="image"``)
@@ -50,12 +50,26 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def _levi_civita() -> torch.Tensor:
+    """(9, 3): the cross product as one matrix product, (a outer b).flatten() @ E = a x b."""
+    e = torch.zeros(3, 3, 3)
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        e[j, k, i], e[k, j, i] = 1.0, -1.0
+    return e.reshape(9, 3)
+
+
+_CROSS = _levi_civita()
+
+
 def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
     """(..., 6) -> (..., 3, 3): Gram-Schmidt on the two 3-vectors; they become matrix columns."""
     a1, a2 = a[..., 0:3], a[..., 3:6]
     b1 = F.normalize(a1, dim=-1, eps=1e-6)
     b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-6)
-    b3 = torch.cross(b1, b2, dim=-1)
+    # The third column by an outer product and a constant matrix: torch.cross traces to 16 ONNX
+    # nodes of slices and concatenations, this to 4, and every node costs the live graph ~1.5 us.
+    outer = (b1.unsqueeze(-1) * b2.unsqueeze(-2)).flatten(-2)
+    b3 = outer @ _CROSS.to(a.dtype).to(a.device)
     return torch.stack([b1, b2, b3], dim=-1)
 
 
@@ -215,7 +229,8 @@ class TipNet(nn.Module):
         camera's image mean and standard deviation (read by the novelty test only)."""
         n = x01.shape[0]
         x = x01.reshape(n * self.cameras, 1, *x01.shape[-2:])
-        if self.image_stats:
+        mean = std = None
+        if self.image_stats or self.input_norm == "image":
             mean = x.mean(dim=(2, 3), keepdim=True)
             std = (x - mean).pow(2).mean(dim=(2, 3), keepdim=True).sqrt()
         if self.input_norm == "image":
@@ -228,12 +243,41 @@ class TipNet(nn.Module):
             x = (x - self.image_mean) / self.image_std
         if self.pool > 1:
             x = F.avg_pool2d(x, self.pool)
-        feat = self.trunk(x)
+        return self._features(self.trunk(x), mean, std, n)
+
+    def _features(self, feat: torch.Tensor, mean: torch.Tensor | None, std: torch.Tensor | None, n: int) -> torch.Tensor:
+        """The trunk's map (n * cameras, C, h, w) and each image's mean and spread -> (n, novelty_size)."""
         parts = [self.keypoints(feat)] + ([feat.mean(dim=(2, 3))] if self.appearance else [])
         z = torch.cat(parts, dim=1).reshape(n, -1)
         if self.image_stats:
             z = torch.cat([z, torch.cat([mean, std], dim=1).reshape(n, -1)], dim=1)
         return z
+
+    def _foldable(self) -> bool:
+        """Whether the dataset standardisation can ride in the first layer's weights: an affine map
+        of the pixels into a convolution without padding (the patch stem) is exact there."""
+        return self.input_norm == "dataset" and self.pool == 1 and self.options["stem"] == "patch4"
+
+    def live_image_features(self, levels: torch.Tensor) -> torch.Tensor:
+        """:meth:`image_features` of (N, cameras, H, W) pixel levels 0..255 (float), as the live graph
+        computes them: the /255 and the standardisation folded into the first layer's weights and
+        bias (constants once exported), so no pass over the full images is spent on arithmetic the
+        first layer can absorb (three of them, about 15 us a frame)."""
+        if not self._foldable():
+            return self.image_features(levels / 255.0)
+        n = levels.shape[0]
+        x = levels.reshape(n * self.cameras, 1, *levels.shape[-2:])
+        mean = std = None
+        if self.image_stats:
+            m = x.mean(dim=(2, 3), keepdim=True)
+            d = x - m  # centred first: E[x^2] - E[x]^2 cancels away in float32 on a flash's flat frame
+            mean, std = m / 255.0, (d * d).mean(dim=(2, 3), keepdim=True).sqrt() / 255.0
+        stem = self.trunk[0][0]
+        gain = 1.0 / (255.0 * self.image_std)  # (levels / 255 - mean) / std = levels * gain + offset
+        offset = -self.image_mean / self.image_std
+        y = F.conv2d(x, stem.weight * gain, offset * stem.weight.sum(dim=(1, 2, 3)), stride=stem.stride)
+        feat = self.trunk[1:](self.trunk[0][1:](y))
+        return self._features(feat, mean, std, n)
 
     def novelty(self, z: torch.Tensor) -> torch.Tensor:
         """(N, novelty_size) -> (N,): mean squared standardised distance from the training features
@@ -323,7 +367,7 @@ class TipNet(nn.Module):
 
         This is the graph ``tipsense export`` writes: uint8 in, millimetres out, state explicit. The
         caller resets the state after a long run of unused frames (see tipsense.validity)."""
-        z = self.image_features(frames_u8.float() / 255.0)
+        z = self.live_image_features(frames_u8.float())
         novelty = self.novelty(z)
         used = self.usable(novelty, valid)
         e = self.embed_frames(z, servo_deg, used)

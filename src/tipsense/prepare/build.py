@@ -206,7 +206,10 @@ def _decode(src, images, luma, start: int, expected: int, size, progress_cb, thr
         if rgb.shape[:2] != (h, w):
             raise InputError(src.video, f"frame size changes to {rgb.shape[1]}x{rgb.shape[0]}", frame=i)
         images[start + i] = resize_frame(rgb, size)
-        luma[start + i] = luma_small(frame, lsize)
+        try:
+            luma[start + i] = luma_small(frame, lsize)
+        except InputError as e:  # another camera's size that does not reduce to the dataset's luma size
+            raise InputError(src.video, e.message, frame=i) from None
         g = rgb[::stride, ::stride].mean(axis=2, dtype=np.float32)
         if thumbs is None:
             thumbs = np.empty((expected, *g.shape), dtype=np.float32)
@@ -574,8 +577,8 @@ def prepare_dataset(
         (tmp / "meta").mkdir()
         (tmp / "cache").mkdir()
         images = open_npy_memmap(tmp / "cache" / "images.npy", np.uint8, (total, h, w, 3))  # full disk: ENOSPC, not SIGBUS
-        # One luma cache size for the whole dataset, from the first camera's source size (swscale
-        # brings any other source size to it).
+        # One luma cache size for the whole dataset, from the first camera's source size (a camera of
+        # another size must reduce to it by a whole factor: 960x720 does, 640x480 does not).
         lw, lh = luma_size(*loaded[0].source_size)
         luma = open_npy_memmap(tmp / "cache" / "luma.npy", np.uint8, (total, lh, lw))
         cursor = 0
