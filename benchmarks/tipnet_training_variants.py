@@ -49,6 +49,11 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "no-temporal": ({"temporal": "none"}, {}),  # each frame alone (still both cameras and the servo)
     "one-camera": ({"cameras": ["cam0"]}, {}),
     "no-servo": ({"servo": False}, {}),  # the vision-only variant (`train --no-servo`)
+    "window-32": ({}, {"WINDOW": 32, "BURN_IN": 8}),  # 1.1 s windows (the default before 64)
+    "window-96": ({}, {"WINDOW": 96, "BURN_IN": 16}),
+    "vision-probe-0.5": ({}, {"AUX_VISION_WEIGHT": 0.5}),  # a training-only head on the image features alone
+    "vision-probe-1": ({}, {"AUX_VISION_WEIGHT": 1.0}),
+    "vision-probe-2": ({}, {"AUX_VISION_WEIGHT": 2.0}),
 }
 
 
@@ -67,7 +72,8 @@ def main(argv=None) -> int:
         ap.error(f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}")
     out = args.out or Path(tempfile.mkdtemp(prefix="tipnet_variants_"))
     defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
-                                            "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER")}
+                                            "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER",
+                                            "AUX_VISION_WEIGHT", "WINDOW", "BURN_IN")}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

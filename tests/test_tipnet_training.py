@@ -38,3 +38,22 @@ def test_the_saved_model_is_the_weight_average_and_resume_carries_it_on(tiny_stu
     resumed = load_file(str(run / "checkpoint.safetensors"))
     # counted on from the first run's steps, not restarted at the resumed weights
     assert int(resumed["ema/n_averaged"]) > int(ckpt["ema/n_averaged"])
+
+
+def test_the_vision_probe_trains_beside_the_network_and_stays_out_of_the_model(tiny_study, tmp_path_factory,
+                                                                               tmp_path, monkeypatch):
+    import tipsense.train_seq as TS
+
+    monkeypatch.setattr(TS, "AUX_VISION_WEIGHT", 1.0)
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    kw = dict(model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=1)
+    probes = {}
+    for lr in (1e-3, 3e-3):  # the same initialisation (seed 0), stepped by two learning rates
+        run = tmp_path / f"lr{lr}"
+        train(dataset, run, lr=lr, **kw)
+        ckpt = load_file(str(run / "checkpoint.safetensors"))
+        probes[lr] = {k[len("probe/"):]: v for k, v in ckpt.items() if k.startswith("probe/")}
+        # the model a user loads is TipNet alone: the probe is a training aid
+        assert not any(k.startswith("probe") for k in load_file(str(run / "model.safetensors")))
+    assert probes[1e-3].keys() == {"0.weight", "0.bias", "2.weight", "2.bias"}
+    assert not torch.equal(probes[1e-3]["0.weight"], probes[3e-3]["0.weight"])  # the optimizer steps it

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from . import data as D
 from . import sequences as S
@@ -27,11 +28,14 @@ from .fsutil import write_text_atomic
 from .models import build_model
 from .validity import COAST_FRAMES
 
-# Windows of 32 frames (1.1 s at 30 fps): long enough to see the servo's lag and the finger's
-# hysteresis; the first 8 frames of each only warm the state up and carry no loss, because a
-# window starts from a zero state that the live estimator only has at a take's first frame.
-WINDOW = 32
-BURN_IN = 8
+# Windows of 64 frames (2.1 s at 30 fps): long enough to see the servo's lag (0.2-0.45 s on the
+# twin's builds) and the finger's play from one reversal to the next; the first 16 frames of each
+# only warm the state up and carry no loss, because a window starts from a zero state that the
+# live estimator only has at a take's first frame. Over 16 runs (both demo studies x 8 split
+# seeds) 64 frames gave 0.85x the test MSE of 32 (geometric mean; better in 10, mean MSE 0.90x and
+# 0.92x per study; docs/models.md), at about 1.5x the training time (later best epochs).
+WINDOW = 64
+BURN_IN = 16
 # Each axis's squared error (standardised by its training spread) is weighted by
 # (std_axis² / mean std²) ** this power: 0 weighs the axes alike in standard deviations, 1 in mm²
 # (the figure that is judged, where y's 4 mm spread counts for little beside x's 20). Off: over
@@ -64,6 +68,12 @@ EPOCH_PASSES = 1
 # a draw. Over 2 studies x 2 initialisations the test MSE fell from 164 to 123 mm² (mean of 4) at
 # 0.9, 147 at 0.97 (docs/models.md). 0: off.
 EMA_DECAY = 0.9
+# A vision-only probe in training: a small head reads each frame's image features alone (no servo
+# angle, no recent past) and must give the position from them, with this weight beside the main
+# loss. The probe is dropped after training; what it leaves is image features that say where the
+# tip is by themselves, so the fused head has a camera estimate to hold against the servo angle
+# when contact makes the angle lie. 0: off.
+AUX_VISION_WEIGHT = 0.0
 
 
 def _rotation_targets(quat: np.ndarray) -> np.ndarray:
@@ -204,8 +214,20 @@ def weight_average(net):
     return AveragedModel(net, multi_avg_fn=get_ema_multi_avg_fn(EMA_DECAY), use_buffers=True)
 
 
+def vision_probe(model) -> nn.Module:
+    """The training-only head of AUX_VISION_WEIGHT: image features -> standardised position."""
+    return nn.Sequential(nn.Linear(model.features, model.hidden), nn.ReLU(inplace=True), nn.Linear(model.hidden, 3))
+
+
+def _probe_loss(probe: nn.Module, out, xyz: torch.Tensor, learn: torch.Tensor, model) -> torch.Tensor:
+    """Standardised position MSE of the vision-only probe over the frames in ``learn``."""
+    w = learn.float()
+    err = (probe(out.features) - (xyz - model.target_mean) / model.target_std).pow(2).sum(-1)
+    return (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
+
+
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
-                    servo_noise: bool = True, progress=None, task=None, ema=None) -> dict[str, float]:
+                    servo_noise: bool = True, progress=None, task=None, ema=None, probe=None) -> dict[str, float]:
     model.train()
     rng = np.random.default_rng([seed, epoch])
     items = [w for _ in range(EPOCH_PASSES) for w in S.windows(batcher.takes, batcher.masks, WINDOW, BURN_IN, rng=rng)]
@@ -234,6 +256,8 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
         loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd)
+        if probe is not None:
+            loss = loss + AUX_VISION_WEIGHT * _probe_loss(probe, out, xyz, learn, model)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -336,7 +360,11 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if resume:
         net.load_state_dict(model_state)
     net.to(device)
-    optimizer = torch.optim.Adam(net.parameters(), lr=config["lr"])
+    probe = vision_probe(net).to(device) if AUX_VISION_WEIGHT > 0 else None
+    if probe is not None and resume and "probe" in saved_parts:
+        probe.load_state_dict(saved_parts["probe"])
+    params = list(net.parameters()) + ([] if probe is None else list(probe.parameters()))
+    optimizer = torch.optim.Adam(params, lr=config["lr"])
     if resume:
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
@@ -380,14 +408,15 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             for g in optimizer.param_groups:
                 g["lr"] = config["lr"] * 0.5 * (1 + np.cos(np.pi * epoch / config["epochs"]))
             tr = train_one_epoch(net, batcher, optimizer, batch_size=config["batch_size"], epoch=epoch,
-                                 seed=config["seed"], jitter=jitter, progress=bar, task=batch_task, ema=ema)
+                                 seed=config["seed"], jitter=jitter, progress=bar, task=batch_task, ema=ema,
+                                 probe=probe)
             judged = net if ema is None else ema.module
             va = evaluate(judged, seq, takes, masks["val"], device)
             rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
             history.append(rec)
             stopped_early = record_epoch(work, net, optimizer, state=state, history=history, meta=meta,
                                          patience=config["patience"], world=1, device=device, judged=judged,
-                                         extra=None if ema is None else {"ema": ema},
+                                         extra={k: m for k, m in (("ema", ema), ("probe", probe)) if m is not None} or None,
                                          checkpoint={"config": config, "statistics": stats,
                                                      "normalization": meta["normalization"], "targets": meta["targets"],
                                                      "dataset": meta["dataset"]})

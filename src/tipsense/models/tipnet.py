@@ -93,6 +93,7 @@ class TipNetOutput(NamedTuple):
     novelty: torch.Tensor  # (...,) standardised distance of the image features from the training frames'
     used: torch.Tensor  # (...,) 1 where the frame updated the state (valid and familiar), else 0
     run: torch.Tensor  # (B,) frames in a row not used, at the end (carry it into the next window)
+    features: torch.Tensor | None = None  # (B, T, features) the image features the network reads (forward only)
 
 
 class SpatialSoftArgmax(nn.Module):
@@ -359,7 +360,8 @@ class TipNet(nn.Module):
             if coast_limit is not None:
                 h = h * (run <= coast_limit).to(h.dtype).reshape(-1, 1)
         pos, rot, sig, sig_r = (torch.stack(part, 1) if part[0] is not None else None for part in zip(*outs))
-        return TipNetOutput(pos, rot, h, sig, sig_r, novelty.reshape(b, t), used, run)
+        return TipNetOutput(pos, rot, h, sig, sig_r, novelty.reshape(b, t), used, run,
+                            z[:, :self.features].reshape(b, t, -1))
 
     def step(self, frames_u8: torch.Tensor, servo_deg: torch.Tensor | None, h: torch.Tensor, valid: torch.Tensor):
         """One live frame: (1, cameras, H, W) uint8 -> position (1, 3) mm, rotation (1, 3, 3), state,
