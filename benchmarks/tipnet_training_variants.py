@@ -49,7 +49,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "no-temporal": ({"temporal": "none"}, {}),  # each frame alone (still both cameras and the servo)
     "one-camera": ({"cameras": ["cam0"]}, {}),
     "no-servo": ({"servo": False}, {}),  # the vision-only variant (`train --no-servo`)
-    "window-32": ({}, {"WINDOW": 32, "BURN_IN": 8}),  # 1.1 s windows (the default before 64)
+    "window-64": ({}, {"WINDOW": 64, "BURN_IN": 16}),  # 2.1 s windows: the servo's lag and play in view
     "window-96": ({}, {"WINDOW": 96, "BURN_IN": 16}),
     "vision-probe-0.5": ({}, {"AUX_VISION_WEIGHT": 0.5}),  # a training-only head on the image features alone
     "vision-probe-1": ({}, {"AUX_VISION_WEIGHT": 1.0}),

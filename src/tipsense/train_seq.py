@@ -28,14 +28,14 @@ from .fsutil import write_text_atomic
 from .models import build_model
 from .validity import COAST_FRAMES
 
-# Windows of 64 frames (2.1 s at 30 fps): long enough to see the servo's lag (0.2-0.45 s on the
-# twin's builds) and the finger's play from one reversal to the next; the first 16 frames of each
-# only warm the state up and carry no loss, because a window starts from a zero state that the
-# live estimator only has at a take's first frame. Over 16 runs (both demo studies x 8 split
-# seeds) 64 frames gave 0.85x the test MSE of 32 (geometric mean; better in 10, mean MSE 0.90x and
-# 0.92x per study; docs/models.md), at about 1.5x the training time (later best epochs).
-WINDOW = 64
-BURN_IN = 16
+# Windows of 32 frames (1.1 s at 30 fps): long enough to see the servo's lag and the finger's
+# hysteresis; the first 8 frames of each only warm the state up and carry no loss, because a
+# window starts from a zero state that the live estimator only has at a take's first frame.
+# Windows of 64 (16 burn-in) gave 0.85x the position MSE over 16 runs, but half the optimizer
+# steps an epoch: the orientation got worse in both demo studies (15.3 against 11.7 degrees, 12.4
+# against 8.8) and a short study's model under-trained (docs/models.md), so 32 stays.
+WINDOW = 32
+BURN_IN = 8
 # Each axis's squared error (standardised by its training spread) is weighted by
 # (std_axis² / mean std²) ** this power: 0 weighs the axes alike in standard deviations, 1 in mm²
 # (the figure that is judged, where y's 4 mm spread counts for little beside x's 20). Off: over
