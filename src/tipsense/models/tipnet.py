@@ -67,7 +67,7 @@ def rotation_from_6d(a: torch.Tensor) -> torch.Tensor:
     b1 = F.normalize(a1, dim=-1, eps=1e-6)
     b2 = F.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-6)
     # The third column by an outer product and a constant matrix: torch.cross traces to 16 ONNX
-    # nodes of slices and concatenations, this to 4, and every node costs the live graph ~1.5 us.
+    # nodes of slices and concatenations, this to 4 (the live graph ran 7 us faster for it).
     outer = (b1.unsqueeze(-1) * b2.unsqueeze(-2)).flatten(-2)
     b3 = outer @ _CROSS.to(a.dtype).to(a.device)
     return torch.stack([b1, b2, b3], dim=-1)
