@@ -12,8 +12,8 @@ import torch
 
 from . import data as D
 from .errors import InputError
-from .metrics import prediction_metrics
 from .export import sequence_io
+from .metrics import prediction_metrics
 from .models import is_sequence, load_model
 from .train import model_inputs
 

@@ -72,7 +72,8 @@ EMA_DECAY = 0.9
 # angle, no recent past) and must give the position from them, with this weight beside the main
 # loss. The probe is dropped after training; what it leaves is image features that say where the
 # tip is by themselves, so the fused head has a camera estimate to hold against the servo angle
-# when contact makes the angle lie. 0: off.
+# when contact makes the angle lie. Off: at weight 1 it gave 0.96x the test MSE over 16 runs on
+# the two demo studies, better in 8 (docs/models.md). 0: off.
 AUX_VISION_WEIGHT = 0.0
 
 
