@@ -101,12 +101,17 @@ def luma_size(width: int, height: int, factor: int = LUMA_FACTOR) -> tuple[int, 
     return max(1, width // factor), max(1, height // factor)
 
 
+def _check_array_frame(frame: np.ndarray) -> None:
+    """Raise InputError unless ``frame`` is uint8 HxW (grey) or HxWx3 (RGB)."""
+    if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):
+        raise InputError(None, f"a frame must be uint8 HxW (grey) or HxWx3 (RGB), got {frame.dtype} {frame.shape}")
+
+
 def luma_plane(frame) -> tuple[np.ndarray, bool]:
     """A decoded frame (``av.VideoFrame``, uint8 HxW grey or HxWx3 RGB) -> its uint8 HxW luma (a
     view of the decoder's plane where the frame has one: no copy) and whether it is full range."""
     if isinstance(frame, np.ndarray):
-        if frame.dtype != np.uint8 or frame.ndim not in (2, 3) or (frame.ndim == 3 and frame.shape[2] != 3):
-            raise InputError(None, f"a frame must be uint8 HxW (grey) or HxWx3 (RGB), got {frame.dtype} {frame.shape}")
+        _check_array_frame(frame)
         if frame.ndim == 2:
             return frame, True
         frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
@@ -142,7 +147,7 @@ def luma_small(frame, size: tuple[int, int], method: str = LUMA_NAME) -> np.ndar
     width, height = size
     if method == LEGACY_LUMA_NAME:
         if isinstance(frame, np.ndarray):
-            luma_plane(frame)  # the same checks of what a frame may be
+            _check_array_frame(frame)
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="gray" if frame.ndim == 2 else "rgb24")
         return frame.reformat(width=width, height=height, format="gray", interpolation="AREA").to_ndarray()
     if method != LUMA_NAME:

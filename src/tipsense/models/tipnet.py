@@ -231,7 +231,7 @@ class TipNet(nn.Module):
         n = x01.shape[0]
         x = x01.reshape(n * self.cameras, 1, *x01.shape[-2:])
         mean = std = None
-        if self.image_stats or self.input_norm == "image":
+        if self.image_stats:  # always with input_norm "image", which standardises by them
             mean = x.mean(dim=(2, 3), keepdim=True)
             std = (x - mean).pow(2).mean(dim=(2, 3), keepdim=True).sqrt()
         if self.input_norm == "image":
