@@ -54,6 +54,12 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "vision-probe-0.5": ({}, {"AUX_VISION_WEIGHT": 0.5}),  # a training-only head on the image features alone
     "vision-probe-1": ({}, {"AUX_VISION_WEIGHT": 1.0}),
     "vision-probe-2": ({}, {"AUX_VISION_WEIGHT": 2.0}),
+    "servo-drift-0.3": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # the angle runs away from the images in 30 % of windows
+    "servo-drift-0.5": ({}, {"SERVO_DRIFT_SHARE": 0.5}),
+    "servo-angle": ({"arch": {"servo_history": False}}, {}),  # the present angle alone, not its recent past
+    "stop-on-mse": ({}, {"STOP_ON": "mse"}),  # early stopping on the position MSE alone
+    "servo-angle-stop-on-mse": ({"arch": {"servo_history": False}}, {"STOP_ON": "mse"}),  # the default before both
+    "no-temporal-stop-on-mse": ({"temporal": "none"}, {"STOP_ON": "mse"}),
 }
 
 
@@ -73,7 +79,8 @@ def main(argv=None) -> int:
     out = args.out or Path(tempfile.mkdtemp(prefix="tipnet_variants_"))
     defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
                                             "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER",
-                                            "AUX_VISION_WEIGHT", "WINDOW", "BURN_IN")}
+                                            "AUX_VISION_WEIGHT", "WINDOW", "BURN_IN", "STOP_ON",
+                                            "SERVO_DRIFT_SHARE", "SERVO_DRIFT_MAX_DEG")}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

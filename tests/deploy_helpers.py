@@ -105,8 +105,8 @@ def trained_run(tmp_path_factory, study: Path) -> Path:
 
 
 def trained_tipnet(tmp_path_factory, study: Path) -> Path:
-    """TipNet (both cameras, the servo angle, GRU, orientation) trained on the tiny study, once per
-    process (about 20 s on one core). The frame split, as for ``trained_run``: each of the three
+    """TipNet as ``train`` makes it by default (both cameras, the servo history, GRU, orientation),
+    trained on the tiny study once per process (about 20 s on one core). The frame split, as for ``trained_run``: each of the three
     takes is another simulated finger build, and a model that saw one build cannot be asked to
     track another after a few seconds of training; the test frames' labels are never trained on."""
     key = (str(study), "tipnet")
@@ -134,19 +134,27 @@ def luma_clip(path: Path, size: tuple[int, int] = TIPNET_INPUT) -> np.ndarray:
 
 
 def make_tipnet_folder(run: Path, luma: np.ndarray, *, cameras: tuple[str, ...] = ("cam0", "cam1"), servo: bool = True,
-                       temporal: str = "gru", orientation: bool = True, seed: int = 0) -> Path:
+                       temporal: str = "gru", orientation: bool = True, seed: int = 0,
+                       servo_history: bool = False) -> Path:
     """A real TipNet model folder as ``train_seq.fit`` writes it: fixed-seed weights, image statistics
-    of ``luma`` ((n, h, w) uint8 grey frames), servo statistics of a 0..80 degree sweep."""
+    of ``luma`` ((n, h, w) uint8 grey frames), servo statistics of a 0..80 degree sweep (with
+    ``servo_history``, of its features, per column)."""
     from tipsense.preprocess import LUMA_NAME
+    from tipsense.servo_history import servo_history_features
 
     run.mkdir(parents=True, exist_ok=True)
     h, w = luma.shape[1:]
-    arch = {"cameras": len(cameras), "servo": servo, "temporal": temporal, "orientation": orientation}
+    arch = {"cameras": len(cameras), "servo": servo, "temporal": temporal, "orientation": orientation,
+            "servo_history": servo_history}
     torch.manual_seed(seed)
     net = build_model("tipnet", input_size=(w, h), **arch)
     px = luma.astype(np.float64) / 255.0
     stats = {"image_mean": float(px.mean()), "image_std": float(px.std()), "target_mean": [5.0, 0.0, 95.0],
              "target_std": [12.0, 0.5, 6.0], "servo_mean": 40.0, "servo_std": 23.0}
+    if servo_history:
+        t = np.arange(300) / 30.0
+        feats = servo_history_features(t, 40.0 - 40.0 * np.cos(t))
+        stats["servo_mean"], stats["servo_std"] = feats.mean(0).tolist(), np.maximum(feats.std(0), 1e-3).tolist()
     net.set_statistics(**stats)
     meta = {
         "architecture": "tipnet",

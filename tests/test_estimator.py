@@ -308,6 +308,43 @@ def test_tipnet_onnxruntime_from_folder_and_file_match_torch(tipnet_run, two_cam
     assert np.ptp(ref, axis=0).max() > 1e-2
 
 
+def test_tipnet_reading_the_servo_history_streams_as_it_was_evaluated(tmp_path, two_cameras):
+    """A model that reads the servo angle's recent past gets its features from the estimator, which
+    builds them from the angles and times of its calls: the stream must equal the window forward
+    fed the features of the whole log, on every backend, and reset() must forget the past."""
+    from deploy_helpers import make_tipnet_folder
+
+    from tipsense.export import export_onnx
+    from tipsense.servo_history import SERVO_HISTORY_SIZE, servo_history_features
+
+    frames, luma = two_cameras
+    run = make_tipnet_folder(tmp_path / "hist", luma.reshape(-1, 30, 40), servo_history=True)
+    model, _ = load_model(run)
+    feats = servo_history_features(np.arange(N_SEQ) / 30, SERVO).astype(np.float32)
+    assert feats.shape == (N_SEQ, SERVO_HISTORY_SIZE)
+    with torch.no_grad():
+        want = model(torch.from_numpy(luma[None]).float() / 255.0, torch.from_numpy(feats[None]),
+                     torch.from_numpy(VALID[None])).pos[0].numpy()
+    onnx_file = export_onnx(run, tmp_path / "hist.onnx")
+    for est in (TipEstimator.load(run), TipEstimator.load(run, backend="onnxruntime", threads=1),
+                TipEstimator.load(onnx_file, threads=1)):
+        with est:
+            got = run_stream(est, frames)
+            np.testing.assert_allclose(got[:, :3], want, atol=1e-3, rtol=0)
+            # The present angle alone does not fix the answer: after a sweep to 75 degrees, 75 again
+            # is not 75 from rest.
+            after_sweep = est.estimate((frames[0][-1], frames[1][-1]), t=N_SEQ / 30, servo_deg=SERVO[-1])
+            est.reset()
+            first = est.estimate((frames[0][0], frames[1][0]), t=0.0, servo_deg=SERVO[0])
+            np.testing.assert_allclose(first.xyz, got[0, :3], atol=1e-5)
+            with pytest.raises(InputError, match="time went backwards"):
+                est.estimate((frames[0][1], frames[1][1]), t=-1.0, servo_deg=SERVO[1])
+            est.reset()
+            fresh = est.estimate((frames[0][-1], frames[1][-1]), t=0.0, servo_deg=SERVO[-1])
+            assert np.abs(fresh.xyz - after_sweep.xyz).max() > 1e-3
+    assert np.ptp(want, axis=0).max() > 1e-2
+
+
 @pytest.mark.parametrize("backend", ["torch", "onnxruntime"])
 def test_tipnet_bad_calls_are_clear_input_errors(tipnet_run, two_cameras, backend):
     frames, _ = two_cameras

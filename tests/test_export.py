@@ -211,7 +211,9 @@ def test_tipnet_onnx_equals_pytorch_and_evaluation_over_a_whole_take(tmp_path_fa
         for k, rows in enumerate(take.luma_index):
             pair = tuple(decoded[cam][i] for cam, i in (frame_of_row[r] for r in rows))
             for est in (pt, rt):
-                e = est.estimate(pair, servo_deg=float(servo[k]), valid=bool(take.paired[k]), reason="unpaired")
+                # the capture times: the servo history is built on them, as evaluation builds it
+                e = est.estimate(pair, float(take.t[k]), servo_deg=float(servo[k]), valid=bool(take.paired[k]),
+                                 reason="unpaired")
                 got[est.backend].append(np.r_[e.xyz, e.quat, e.sigma_mm, e.sigma_deg, e.novelty])
                 reasons[est.backend].append(e.reason or "")
     pt_out, rt_out = np.array(got["torch"]), np.array(got["onnxruntime"])

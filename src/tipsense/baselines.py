@@ -15,6 +15,7 @@ import pandas as pd
 from . import data as D
 from .errors import InputError
 from .metrics import prediction_metrics
+from .servo_history import servo_history_features
 
 BASELINES = ("mean", "servo", "servo-history", "werner")
 # SVR costs O(n²) in memory and time; a few thousand frames already fix its fit.
@@ -52,52 +53,8 @@ def _features(ds: D.Dataset, rows: np.ndarray, chunk: int = 256) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- servo history
-# A soft finger follows its servo with dead time, a viscoelastic lag, backlash-like hysteresis and
-# slow creep, so the angle now says little about the bend now. The features describe the angle's
-# causal past within one take: its value at lags out to 2 s, its recent changes, a
-# Prandtl-Ishlinskii basis (play operators of several widths: where the angle stands since its
-# last reversal) and exponential averages of those at lag- and creep-like time constants.
-SERVO_LAGS_S = (0.1, 0.2, 0.35, 0.5, 0.75, 1.0, 1.5, 2.0)
-SERVO_PLAY_WIDTHS_DEG = (4.0, 8.0, 12.0, 16.0)
-SERVO_EMA_TAUS_S = (0.15, 0.3, 0.5, 1.0)
-SERVO_CREEP_TAU_S = 20.0
-
-
-def _play(s: np.ndarray, width: float) -> np.ndarray:
-    """Backlash operator: the output follows the input only once it moves past half the width."""
-    half, out = width / 2, np.empty_like(s)
-    y = float(s[0])
-    for i, v in enumerate(s):  # sequential by nature; a few thousand samples per take
-        y = min(max(y, v - half), v + half)
-        out[i] = y
-    return out
-
-
-def _ema(t: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
-    """Exponential average with time constant ``tau`` on an irregular time grid (exact per step)."""
-    decay = np.exp(-np.diff(t, prepend=t[0]) / tau)
-    out = np.empty_like(u)
-    y = np.array(u[0], dtype=np.float64)
-    for i in range(len(u)):
-        y = decay[i] * y + (1.0 - decay[i]) * u[i]
-        out[i] = y
-    return out
-
-
-def servo_history_features(t: np.ndarray, servo_deg: np.ndarray) -> np.ndarray:
-    """(n, F) causal features at every sample of one take's servo log (t increasing, finite).
-
-    Row i depends only on samples at or before t[i]; before the first sample the angle is taken
-    as constant (the finger at rest when the log starts).
-    """
-    t = np.asarray(t, np.float64)
-    s = np.asarray(servo_deg, np.float64)
-    lagged = np.stack([np.interp(t - lag, t, s) for lag in SERVO_LAGS_S], axis=1)
-    plays = np.stack([_play(s, w) for w in SERVO_PLAY_WIDTHS_DEG], axis=1)
-    smoothed = np.concatenate([_ema(t, np.column_stack([s, plays]), tau) for tau in SERVO_EMA_TAUS_S], axis=1)
-    creep = _ema(t, s, SERVO_CREEP_TAU_S)
-    changes = s[:, None] - lagged[:, :3]  # velocity-like: how far the angle moved in 0.1-0.35 s
-    return np.column_stack([s, lagged, changes, plays, smoothed, creep])
+# The features (the angle's lags, changes, play operators and averages) are tipsense.servo_history's,
+# the same TipNet reads with arch servo_history.
 
 
 def _servo_logs(ds: D.Dataset) -> dict[str, tuple[np.ndarray, np.ndarray]]:

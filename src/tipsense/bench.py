@@ -183,22 +183,28 @@ def _random_model(name: str, folder: Path, clip: Path) -> Path:
 
 
 def _random_sequence_model(name: str, folder: Path, clip: Path) -> Path:
-    """A TipNet folder as ``train`` writes it (both cameras, the servo angle, the architecture's
-    defaults), fixed-seed random weights, image statistics of the clip's luma."""
+    """A TipNet folder as ``train`` writes it (both cameras, the servo history, the architecture's
+    defaults for a new run), fixed-seed random weights, image statistics of the clip's luma."""
     import torch
 
     from .io.video import open_video
     from .models import build_model, save_model
     from .preprocess import LUMA_FACTOR, LUMA_NAME, luma_size, luma_small
+    from .servo_history import servo_history_features
+    from .train_seq import NEW_RUN_ARCH
 
     with open_video(clip) as v:
         size = luma_size(v.width, v.height)
         px = np.stack([luma_small(f, size) for _, (_, _, f) in zip(range(30), v.frames(fmt=None))]) / 255.0
     cameras = ["cam0", "cam1"]
     torch.manual_seed(0)
-    model = build_model(name, input_size=size, cameras=len(cameras), servo=True)
+    model = build_model(name, input_size=size, cameras=len(cameras), servo=True, **NEW_RUN_ARCH)
     stats = {"image_mean": float(px.mean()), "image_std": float(max(px.std(), 1e-3)), "target_mean": [0.0, 0.0, 100.0],
              "target_std": [10.0, 10.0, 5.0], "servo_mean": 30.0, "servo_std": 20.0}
+    if model.servo_history:  # the features' statistics over the sweep the benchmark feeds
+        i = np.arange(300)
+        feats = servo_history_features(i / FEED_FPS, [_servo_angle(k) for k in i])
+        stats["servo_mean"], stats["servo_std"] = feats.mean(0).tolist(), np.maximum(feats.std(0), 1e-3).tolist()
     model.set_statistics(**stats)
     run = folder / name
     run.mkdir(parents=True, exist_ok=True)
@@ -208,7 +214,8 @@ def _random_sequence_model(name: str, folder: Path, clip: Path) -> Path:
         "input": {"width": size[0], "height": size[1], "camera": cameras[0], "cameras": cameras, "format": "gray",
                   "resize": LUMA_NAME, "factor": LUMA_FACTOR},
         "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]]},
-        "servo": {"used": True, "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
+        "servo": {"used": True, "history": model.servo_history, "mean_deg": stats["servo_mean"],
+                  "std_deg": stats["servo_std"]},
         "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": stats["target_mean"], "std": stats["target_std"]},
         "state": {"size": model.hidden, "temporal": model.temporal},
         "config": {"note": "random weights for benchmarking"},
@@ -225,6 +232,9 @@ def _camera_clips(cameras: list[str], clip: Path) -> list[Path]:
         sibling = clip.parent / f"{cam}{clip.suffix}"
         out.append(sibling if sibling.is_file() else clip)
     return out
+
+
+FEED_FPS = 30.0  # the feed's frames are given the times of a 30 fps stream (the servo history follows them)
 
 
 def _servo_angle(i: int) -> float:
@@ -250,7 +260,7 @@ class _Feed:
         self.i += 1
         est = self.est
         servo = _servo_angle(self.i) if est.uses_servo else None
-        return dec, est.estimate(tuple(frames) if est.is_sequence else frames[0], servo_deg=servo)
+        return dec, est.estimate(tuple(frames) if est.is_sequence else frames[0], self.i / FEED_FPS, servo_deg=servo)
 
     def close(self) -> None:
         for c in self.clips:

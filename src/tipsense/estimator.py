@@ -6,7 +6,9 @@
         est.reset()                                               # a new stream: clear the state
 
 TipNet (the default, a sequence model) reads one frame per camera it was trained with, plus the
-servo angle when it used one, and keeps its recent-past state between calls. A frame is the
+servo angle when it used one (a model trained on the servo angle's recent past gets its features
+from the angles and the times ``t`` of the calls: pass the frames' capture times), and keeps its
+recent-past state between calls. A frame is the
 decoder's ``av.VideoFrame`` (fast path: its luma plane is box-reduced in place, no RGB
 conversion, exactly as ``prepare`` built the training cache) or a numpy uint8 array (RGB HxWx3, or
 grey HxW; RGB is converted to luma first, which is slower and not bit-identical to the decoder's
@@ -37,6 +39,7 @@ import numpy as np
 from .errors import InputError, TipsenseError
 from .postprocess import Chain, quaternion_from_matrix
 from .preprocess import check_frame, luma_small, normalize, resize_frame, to_unit_float
+from .servo_history import ServoHistory
 from .validity import Validity, check_moment
 
 BACKENDS = ("torch", "onnxruntime")
@@ -177,11 +180,11 @@ class _TorchStep:
     def initial_state(self):
         return self.torch.zeros(1, self.state_size, device=self.device)
 
-    def step(self, frames: np.ndarray, servo: float | None, state, valid: bool):
+    def step(self, frames: np.ndarray, servo: float | np.ndarray | None, state, valid: bool):
         torch = self.torch
         with torch.inference_mode():
             x = torch.from_numpy(frames).to(self.device)
-            sv = None if servo is None else torch.tensor([[servo]], dtype=torch.float32, device=self.device)
+            sv = None if servo is None else torch.as_tensor(np.asarray(servo, np.float32).reshape(1, -1), device=self.device)
             pos, rot, h, sig, sig_r, nov = self.model.step(x, sv, state, self._valid[valid])
         return (pos[0].cpu().numpy().astype(np.float64), rot[0].cpu().numpy(), h,
                 sig[0].cpu().numpy().astype(np.float64), float(sig_r[0]), float(nov[0]))
@@ -216,7 +219,7 @@ class _OrtStep:
         # (9 us of a 0.17 ms run). A GPU session takes plain run() calls, which copy as they must.
         shapes = {i.name: i.shape for i in inputs}
         self._in = {FRAMES_NAME: np.zeros(shapes[FRAMES_NAME], np.float32 if self.float_frames else np.uint8),
-                    SERVO_NAME: np.zeros((1, 1), np.float32), STATE_IN_NAME: np.zeros((1, self.state_size), np.float32),
+                    SERVO_NAME: np.zeros((1, max(1, io_["servo_size"])), np.float32), STATE_IN_NAME: np.zeros((1, self.state_size), np.float32),
                     VALID_NAME: np.ones(1, np.float32)}
         if not io_["servo"]:
             del self._in[SERVO_NAME]
@@ -232,13 +235,13 @@ class _OrtStep:
     def initial_state(self) -> np.ndarray:
         return np.zeros((1, self.state_size), np.float32)
 
-    def step(self, frames: np.ndarray, servo: float | None, state: np.ndarray, valid: bool):
+    def step(self, frames: np.ndarray, servo: float | np.ndarray | None, state: np.ndarray, valid: bool):
         f_name, s_name, h_name, v_name = self.names
         np.copyto(self._in[f_name], frames, casting="unsafe")
         np.copyto(self._in[h_name], state)
         self._in[v_name][0] = 1.0 if valid else 0.0
         if servo is not None:
-            self._in[s_name][0, 0] = servo
+            self._in[s_name][0] = servo  # the angle, or its history's features
         if self._binding is not None:
             self.session.run_with_iobinding(self._binding)
             pos, rot, h, sig, sig_r, nov = (self._out[name] for name in self.outputs)
@@ -281,6 +284,8 @@ class TipEstimator:
             self._previous_sums: np.ndarray | None = None  # and their pixel sums
             self._state = backend.initial_state()
             self._run = 0  # invalid frames in a row
+            # a model that reads the servo angle's recent past: the features, kept up to date here
+            self._servo_history = ServoHistory() if io_["servo_history"] else None
             self.validity = Validity.from_meta(meta, source if source.is_file() else source / "model.json")
         else:
             self.cameras, self.uses_servo, self.has_orientation = [self.camera], False, False
@@ -374,7 +379,9 @@ class TipEstimator:
         """The tip pose for one moment: one decoded frame, or a tuple of one frame per camera
         (``self.cameras`` order), each an ``av.VideoFrame`` or a numpy uint8 RGB HxWx3 / grey HxW array.
 
-        ``t`` (s) is the frames' capture time, used by temporal filters; wall-clock time if omitted.
+        ``t`` (s) is the frames' capture time, used by temporal filters and by a model that reads
+        the servo angle's recent past (its features follow the angle in time); wall-clock time if
+        omitted.
         ``servo_deg``: the present servo angle, required by a model trained with it (ignored by
         others). Sequence models check every frame (tipsense.validity) and flag the estimate invalid,
         with a reason, where one fails; ``valid=False`` (with a ``reason``, e.g. ``unpaired``) flags it
@@ -436,6 +443,8 @@ class TipEstimator:
     def _estimate_step(self, frames: tuple, t: float | None, servo_deg, reason: str | None) -> Estimate:
         t0 = time.perf_counter()
         servo = self._servo_value(servo_deg)
+        if self._servo_history is not None:  # updated on every frame, valid or not, as in training
+            servo = self._servo_history.update(time.monotonic() if t is None else t, servo)
         got = 0
         for k, frame in enumerate(frames):
             if frame is None:
@@ -476,6 +485,8 @@ class TipEstimator:
         if self.is_sequence:
             self._state = self._backend.initial_state()
             self._previous, self._previous_sums, self._run = None, None, 0
+            if self._servo_history is not None:
+                self._servo_history.reset()
         self.postprocess.reset()
 
     def estimate_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:

@@ -6,7 +6,9 @@ Two graphs, both opset 13 with static shapes (batch 1), normalisation and target
   model's input size -> ``position_mm`` [1, 3];
 - TipNet (sequence models): one live step, ``TipNet.step``. Inputs ``frames`` [1, cameras, H, W]
   grey (uint8, or float32 0..255 with ``float_input=True`` for TensorRT < 8.5, which has no uint8
-  inputs), ``servo_deg`` [1, 1] float32 (only when the model was trained with the servo angle),
+  inputs), ``servo_deg`` [1, 1] float32 (only when the model was trained with the servo angle; a
+  model trained with the servo history takes [1, SERVO_HISTORY_SIZE], the features
+  ``tipsense.servo_history.ServoHistory`` gives for the present angle),
   ``state_in`` [1, S] float32 (zeros at a stream's start) and ``valid`` [1] float32 (1: update the
   state with this frame, 0: keep it, e.g. for a flash or an unpaired camera); outputs
   ``position_mm`` [1, 3], ``rotation`` [1, 3, 3] (columns are the tip frame's axes in frame B),
@@ -34,6 +36,7 @@ from torch import nn
 from .errors import InputError, TipsenseError
 from .fsutil import atomic_file
 from .preprocess import LEGACY_LUMA_NAME, LUMA_NAMES, RESIZE_NAME, normalize
+from .servo_history import SERVO_HISTORY_SIZE
 
 OPSET = 13
 ONNX_SCHEMA = "tipsense.onnx/1"
@@ -106,13 +109,17 @@ def sequence_io(meta: dict[str, Any]) -> dict[str, Any]:
     if resize not in LUMA_NAMES:
         raise InputError(None, f"model.json: input.resize {resize!r} is none of {', '.join(LUMA_NAMES)} (a model "
                                "written by a newer tipsense?)")
+    servo = bool((meta.get("servo") or {}).get("used", arch.get("servo", False)))
+    history = servo and bool(arch.get("servo_history", False))
     return {
         "cameras": cameras,
         "width": int(inp["width"]),
         "height": int(inp["height"]),
         "format": str(inp.get("format", "gray")),
         "resize": resize,
-        "servo": bool((meta.get("servo") or {}).get("used", arch.get("servo", False))),
+        "servo": servo,
+        "servo_history": history,  # the servo input is the angle's recent past (tipsense.servo_history)
+        "servo_size": (SERVO_HISTORY_SIZE if history else 1) if servo else 0,
         "state_size": int((meta.get("state") or {}).get("size", arch.get("hidden", 64))),
         "orientation": bool(arch.get("orientation", True)),
     }
@@ -123,7 +130,10 @@ def sequence_metadata_props(meta: dict[str, Any], *, float_input: bool = False) 
     c, h, w, s = len(io_["cameras"]), io_["height"], io_["width"], io_["state_size"]
     dtype = "float32 (values 0..255)" if float_input else "uint8"
     inputs = [f"{FRAMES_NAME}: {dtype} [1, {c}, {h}, {w}] grey, cameras {','.join(io_['cameras'])} in this order"]
-    if io_["servo"]:
+    if io_["servo_history"]:
+        inputs.append(f"{SERVO_NAME}: float32 [1, {io_['servo_size']}] the servo angle's recent past, "
+                      "tipsense.servo_history.ServoHistory.update(t, degrees) for the present frame")
+    elif io_["servo"]:
         inputs.append(f"{SERVO_NAME}: float32 [1, 1] present servo angle, degrees")
     inputs += [f"{STATE_IN_NAME}: float32 [1, {s}] (zeros at a stream's start; feed back {STATE_OUT_NAME})",
                f"{VALID_NAME}: float32 [1] (1 updates the state with this frame, 0 keeps it)"]
@@ -138,6 +148,7 @@ def sequence_metadata_props(meta: dict[str, Any], *, float_input: bool = False) 
         "tipsense.input_dtype": "float32" if float_input else "uint8",
         "tipsense.resize": io_["resize"],
         "tipsense.servo_used": "true" if io_["servo"] else "false",
+        "tipsense.servo_history": "true" if io_["servo_history"] else "false",
         "tipsense.state_size": str(s),
         "tipsense.input": "; ".join(inputs),
         "tipsense.normalization": "folded into the graph (frames / 255 - mean) / std; servo (deg - mean) / std",
@@ -174,7 +185,7 @@ def sequence_dummies(meta: dict[str, Any], *, float_input: bool = False) -> dict
                          dtype=torch.float32 if float_input else torch.uint8)
     out = {FRAMES_NAME: frames}
     if io_["servo"]:
-        out[SERVO_NAME] = torch.zeros(1, 1)
+        out[SERVO_NAME] = torch.zeros(1, io_["servo_size"])
     out[STATE_IN_NAME] = torch.zeros(1, io_["state_size"])
     out[VALID_NAME] = torch.ones(1)
     return out

@@ -247,7 +247,7 @@ def _save_model_atomic(run: Path, model: nn.Module, meta: dict[str, Any]) -> Non
 def record_epoch(work: Path | None, net: nn.Module, optimizer, *, state: dict[str, Any], history: list[dict[str, Any]],
                  meta: dict[str, Any], patience: int, world: int, device: torch.device,
                  checkpoint: dict[str, Any], judged: nn.Module | None = None,
-                 extra: dict[str, nn.Module] | None = None) -> bool:
+                 extra: dict[str, nn.Module] | None = None, stop_on: str = "mse") -> bool:
     """After an epoch (its row last in ``history``): early-stopping bookkeeping in ``state`` and,
     where ``work`` is given (the writing rank), the best weights, model.json, metrics.csv and the
     checkpoint (``checkpoint`` adds to it what --resume needs). Returns whether to stop early.
@@ -257,11 +257,17 @@ def record_epoch(work: Path | None, net: nn.Module, optimizer, *, state: dict[st
     ``extra`` modules are kept in the checkpoint beside ``net`` (see _save_checkpoint).
 
     Early stopping watches the validation MSE in mm² (the seed's figure), not the standardised
-    loss: an axis that barely moves (small std) would otherwise dominate with its noise."""
+    loss: an axis that barely moves (small std) would otherwise dominate with its noise. With
+    ``stop_on="score"`` it watches the epoch's ``val_score`` instead (TipNet: position and
+    orientation together, see train_seq.evaluate)."""
     rec = history[-1]
-    improved = state["best_val_mse"] is None or rec["val_mse"] < state["best_val_mse"]
+    key = "val_score" if stop_on == "score" else "val_mse"
+    best = state.get("best_score") if stop_on == "score" else state["best_val_mse"]
+    improved = best is None or rec[key] < best
     if improved:
         state.update(best_val_mse=rec["val_mse"], best_epoch=rec["epoch"], bad_epochs=0)
+        if stop_on == "score":
+            state["best_score"] = rec[key]
     else:
         state["bad_epochs"] += 1
     state["epoch"] = rec["epoch"]
@@ -284,10 +290,12 @@ def record_epoch(work: Path | None, net: nn.Module, optimizer, *, state: dict[st
 
 def _write_metrics(run: Path, rows: list[dict[str, Any]]) -> None:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=METRICS_COLUMNS, lineterminator="\n")
+    # a sequence model's validation also reports its orientation error and stopping score
+    columns = METRICS_COLUMNS + [k for k in ("val_orientation_deg", "val_score") if rows and all(k in r for r in rows)]
+    w = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in METRICS_COLUMNS})
+        w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in columns})
     write_text_atomic(run / "metrics.csv", buf.getvalue())
 
 

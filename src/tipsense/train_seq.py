@@ -58,6 +58,12 @@ NLL_WEIGHT = 1.0
 # the network learns to check the angle against the camera rather than trust it. Off: with 4
 # passes it did worse on the demo's study (233 against 162.6 mm²; docs/models.md).
 SERVO_SWAP_SHARE = 0.0
+# A servo angle that lies the way contact makes it lie: in this share of windows the angle runs
+# away from the images by a ramp of up to SERVO_DRIFT_MAX_DEG (servo_drift), so that the network
+# must hold the angle against the camera. Off: in 30 % of the windows it gave 1.13x the test MSE
+# of the default over 16 runs on the two demo studies, better in 5 (docs/models.md).
+SERVO_DRIFT_SHARE = 0.0
+SERVO_DRIFT_MAX_DEG = 25.0
 # How many times per epoch the windows cover each training frame (a vision path needs more steps
 # than the servo shortcut it would otherwise settle for; alone, 4 passes leaned on the servo harder).
 EPOCH_PASSES = 1
@@ -77,6 +83,20 @@ EMA_DECAY = 0.9
 AUX_VISION_WEIGHT = 0.0
 
 
+# Architecture options a new run gets unless told otherwise, where they differ from TipNet's
+# constructor defaults (which stay as they were, so that older model.json files load as trained).
+# The servo angle's recent past in place of the bare angle: 0.87x the test MSE over 16 runs on the
+# two demo studies, better in 12; 0.78x, better in 13, with STOP_ON "score" (docs/models.md).
+NEW_RUN_ARCH = {"servo_history": True}
+# What early stopping watches in a new run: "score" (position and orientation together, see
+# evaluate) or "mse" (the validation position MSE in mm², as runs before it did; a run's config
+# keeps its own). With the servo history the position fits within two or three epochs, and
+# stopping there on the position alone left the orientation half trained (17.2 degrees against
+# 8.8 on the seed-1 study's headline split); over 16 runs the score gave 0.91x the position MSE of
+# stopping on it alone, and a lower orientation error on both demo studies (docs/models.md).
+STOP_ON = "score"
+
+
 def _rotation_targets(quat: np.ndarray) -> np.ndarray:
     """(n, 4) qx, qy, qz, qw -> (n, 3, 3) rotation matrices (identity where the label has none)."""
     from scipy.spatial.transform import Rotation
@@ -88,8 +108,9 @@ def _rotation_targets(quat: np.ndarray) -> np.ndarray:
     return out
 
 
-def statistics(seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray]) -> dict[str, Any]:
-    """Input, servo and target statistics over the training part only."""
+def statistics(seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray], history: bool = False) -> dict[str, Any]:
+    """Input, servo and target statistics over the training part only (``history``: of the servo
+    history's features, one per column)."""
     idx = np.concatenate([tk.luma_index[m & tk.ok].reshape(-1) for tk, m in zip(takes, masks)])
     if len(idx) == 0:
         raise InputError(seq.path, "the training part has no valid frames")
@@ -100,11 +121,26 @@ def statistics(seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray]
     out = {"image_mean": float(px.mean()), "image_std": float(max(px.std(), 1e-3)),
            "target_mean": xyz.mean(0).tolist(), "target_std": np.maximum(xyz.std(0), 1e-3).tolist(),
            "servo_mean": 0.0, "servo_std": 1.0}
-    if seq.has_servo:
+    if seq.has_servo and history:  # one mean and spread per feature
+        sv = np.concatenate([servo_inputs(tk, True)[m & tk.ok] for tk, m in zip(takes, masks)]).astype(np.float64)
+        out["servo_mean"], out["servo_std"] = sv.mean(0).tolist(), np.maximum(sv.std(0), 1e-3).tolist()
+    elif seq.has_servo:
         sv = np.concatenate([tk.servo[m & tk.ok] for tk, m in zip(takes, masks)]).astype(np.float64)
         sv = sv[np.isfinite(sv)]
         out["servo_mean"], out["servo_std"] = float(sv.mean()), float(max(sv.std(), 1e-3))
     return out
+
+
+def servo_inputs(tk: S.Take, history: bool) -> np.ndarray:
+    """What the network reads of a take's servo log, frame by frame: the angle (n,), or with
+    ``history`` its recent past (n, SERVO_HISTORY_SIZE), computed on the primary camera's frame
+    times as the live estimator computes it."""
+    sv = _servo(tk)
+    if not history:
+        return sv
+    from .servo_history import servo_history_features
+
+    return servo_history_features(tk.t, sv).astype(np.float32)
 
 
 def _servo(tk: S.Take) -> np.ndarray:
@@ -144,10 +180,11 @@ def make_jitter(strength: float, rng: np.random.Generator):
 class Batcher:
     """Turns (take, start) windows into model inputs: grey frames in [0, 1], servo, masks, targets."""
 
-    def __init__(self, seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray], device: torch.device):
+    def __init__(self, seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray], device: torch.device,
+                 history: bool = False):
         self.seq, self.takes, self.masks, self.device = seq, takes, masks, device
         self.rot = [_rotation_targets(tk.quat) for tk in takes]
-        self.servo = [_servo(tk) if tk.servo is not None else None for tk in takes]
+        self.servo = [servo_inputs(tk, history) if tk.servo is not None else None for tk in takes]
 
     def batch(self, items: list[tuple[int, int]], length: int):
         """(take number, start) windows -> tensors of shape (B, T, ...); a take shorter than
@@ -191,6 +228,27 @@ def _loss(out, xyz, rot_t, learn, tstd):
         nll = nll + _gaussian_nll(err_rot.detach(), sigma_rad).sum((-1, -2)) * 0.5  # 6 elements ~ 3 axes
     loss = loss + NLL_WEIGHT * (nll * w).sum() / (n * 6)
     return loss, (err_pos * w.unsqueeze(-1)).sum((0, 1)).detach(), n.detach()
+
+
+def servo_drift(servo: torch.Tensor, rng: np.random.Generator, *, start: int, fps: float = 30.0) -> torch.Tensor:
+    """``servo`` (B, T) angles or (B, T, F) history features with, in SERVO_DRIFT_SHARE of the
+    windows, an excess that ramps from zero at a random frame (from ``start`` on) to up to
+    SERVO_DRIFT_MAX_DEG either way at the window's end, as an angle does that runs on while an
+    obstacle holds the finger: the images and labels stay, the angle lies. The history features
+    take the excess through their own filters (exact for all but the play operators, which are not
+    linear)."""
+    from .servo_history import servo_history_features
+
+    b, t = servo.shape[:2]
+    out = servo.clone()
+    for i in np.flatnonzero(rng.random(b) < SERVO_DRIFT_SHARE):
+        a = int(rng.integers(start, max(start + 1, t - 1)))
+        excess = np.zeros(t)
+        excess[a:] = np.linspace(0.0, rng.uniform(-SERVO_DRIFT_MAX_DEG, SERVO_DRIFT_MAX_DEG), t - a)
+        if servo.dim() == 3:
+            excess = servo_history_features(np.arange(t) / fps, excess)
+        out[i] += torch.from_numpy(excess.astype(np.float32)).to(servo.device)
+    return out
 
 
 def drop_runs(valid: torch.Tensor, rng: np.random.Generator, *, start: int, longest: int) -> torch.Tensor:
@@ -245,8 +303,13 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
         learn[:, :BURN_IN] = False
         if servo is not None and servo_noise:
             b = servo.shape[0]
-            gain = torch.from_numpy(rng.normal(1.0, SERVO_GAIN_SD, (b, 1)).astype(np.float32))
-            offset = torch.from_numpy(rng.normal(0.0, SERVO_OFFSET_SD_DEG, (b, 1)).astype(np.float32))
+            shape = (b,) + (1,) * (servo.dim() - 1)
+            gain = torch.from_numpy(rng.normal(1.0, SERVO_GAIN_SD, shape).astype(np.float32))
+            offset = torch.from_numpy(rng.normal(0.0, SERVO_OFFSET_SD_DEG, shape).astype(np.float32))
+            if servo.dim() == 3:  # the history: an offset moves the angles, not their changes
+                from .servo_history import angle_columns
+
+                offset = offset * torch.from_numpy(angle_columns().astype(np.float32))
             servo = servo * gain.to(servo.device) + offset.to(servo.device)
         if servo is not None and SERVO_SWAP_SHARE > 0 and servo.shape[0] > 1:
             swap = np.flatnonzero(rng.random(servo.shape[0]) < SERVO_SWAP_SHARE)
@@ -254,6 +317,8 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
                 other = (swap + rng.integers(1, servo.shape[0], size=len(swap))) % servo.shape[0]  # never itself
                 servo = servo.clone()
                 servo[torch.from_numpy(swap)] = servo[torch.from_numpy(other)]
+        if servo is not None and SERVO_DRIFT_SHARE > 0:
+            servo = servo_drift(servo, rng, start=BURN_IN)
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
         loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd)
@@ -277,7 +342,7 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
 def predict_take(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *, chunk: int = 256):
     """Every frame of one take, causally, the state carried from the first frame to the last."""
     model.eval()
-    servo = _servo(tk) if (model.use_servo and tk.servo is not None) else None
+    servo = servo_inputs(tk, model.servo_history) if (model.use_servo and tk.servo is not None) else None
     h = model.initial_state(1, device)
     pos, rot = [], []
     for a in range(0, len(tk.t), chunk):
@@ -293,20 +358,50 @@ def predict_take(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *
     return np.concatenate(pos).astype(np.float64), (np.concatenate(rot).astype(np.float64) if rot else None)
 
 
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Geodesic angles (rad) between (n, 3, 3) rotation matrices."""
+    cos = (np.einsum("nij,nij->n", a, b) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
 def evaluate(model, seq: S.SequenceData, takes: list[S.Take], masks: list[np.ndarray], device) -> dict[str, float]:
-    """Validation figures (the columns of metrics.csv) over the masked, valid frames."""
+    """Validation figures (the columns of metrics.csv) over the masked, valid frames.
+
+    ``val_score``, what early stopping watches when the run's config says ``stop_on: score``: the
+    share of the validation labels' variance left unexplained, of the position (in mm², summed over
+    the axes, so y's small spread cannot dominate with its noise) and of the orientation (squared
+    geodesic angles, against the labels' spread around their mean rotation), averaged."""
     sse, n = np.zeros(3), 0
+    xyz, rot_err, rot_lab = [], [], []
     for tk, m in zip(takes, masks):
         sel = m & tk.ok
         if not sel.any():
             continue
-        pos, _ = predict_take(model, seq, tk, device)
+        pos, rot = predict_take(model, seq, tk, device)
         sse += np.square(pos[sel] - tk.xyz[sel]).sum(0)
         n += int(sel.sum())
+        xyz.append(tk.xyz[sel].astype(np.float64))
+        if rot is not None and np.isfinite(tk.quat[sel]).all():
+            lab = _rotation_targets(tk.quat[sel]).astype(np.float64)
+            rot_err.append(_angles(rot[sel], lab))
+            rot_lab.append(lab)
     mm2 = sse / max(n, 1)
     tstd = model.target_std.detach().cpu().double().numpy()
-    return {"val_loss": float((mm2 / tstd**2).mean()), "val_mse": float(mm2.mean()),
-            **{f"val_rmse_{a}": float(np.sqrt(v)) for a, v in zip("xyz", mm2)}}
+    out = {"val_loss": float((mm2 / tstd**2).mean()), "val_mse": float(mm2.mean()),
+           **{f"val_rmse_{a}": float(np.sqrt(v)) for a, v in zip("xyz", mm2)}}
+    if n:
+        lab = np.concatenate(xyz)
+        score = mm2.sum() / max(float(lab.var(0).sum()), 1e-9)
+        if rot_err:
+            from scipy.spatial.transform import Rotation
+
+            err, labs = np.concatenate(rot_err), np.concatenate(rot_lab)
+            mean_rot = Rotation.from_matrix(labs).mean().as_matrix()
+            spread = float(np.mean(_angles(labs, np.broadcast_to(mean_rot, labs.shape)) ** 2))
+            out["val_orientation_deg"] = float(np.degrees(err).mean())
+            score = 0.5 * (score + float(np.mean(err**2)) / max(spread, 1e-9))
+        out["val_score"] = float(score)
+    return out
 
 
 def arch_options(config: dict[str, Any]) -> dict[str, Any]:
@@ -352,11 +447,14 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if counts["train"] == 0 or counts["val"] == 0:
         raise InputError(seq.path, f"the {config['split']} split left no training or validation frames")
 
+    if not resume:
+        config["arch"] = {**NEW_RUN_ARCH, **config.get("arch", {})}
+        config.setdefault("stop_on", STOP_ON)
     torch.manual_seed(config["seed"])
     arch = arch_options(config)
     net = build_model(config["model"], outputs=3, input_size=seq.luma_size, **arch)
     arch = dict(net.options)  # the full architecture, defaults included
-    stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"])
+    stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"], net.servo_history)
     net.set_statistics(**stats)
     if resume:
         net.load_state_dict(model_state)
@@ -369,7 +467,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if resume:
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
-    batcher = Batcher(seq, takes, masks["train"], device)
+    batcher = Batcher(seq, takes, masks["train"], device, net.servo_history)
     ema = weight_average(net)
     if ema is not None and resume and "ema" in saved_parts:
         ema.load_state_dict(saved_parts["ema"])  # a checkpoint without the average starts one from its weights
@@ -385,7 +483,9 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         # standardises each image on its own instead
         "normalization": {"mean": [stats["image_mean"]], "std": [stats["image_std"]],
                           "per_image": arch.get("input_norm") == "image"},
-        "servo": {"used": bool(config["servo"]), "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
+        # with arch servo_history the mean and spread are per feature of tipsense.servo_history
+        "servo": {"used": bool(config["servo"]), "history": net.servo_history,
+                  "mean_deg": stats["servo_mean"], "std_deg": stats["servo_std"]},
         "targets": {"names": ["x", "y", "z"], "units": "mm", "mean": stats["target_mean"], "std": stats["target_std"],
                     "orientation": "rotation matrix from 6D (Gram-Schmidt)" if config["orientation"] else None},
         "state": {"size": net.hidden, "temporal": config["temporal"]},
@@ -418,6 +518,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             stopped_early = record_epoch(work, net, optimizer, state=state, history=history, meta=meta,
                                          patience=config["patience"], world=1, device=device, judged=judged,
                                          extra={k: m for k, m in (("ema", ema), ("probe", probe)) if m is not None} or None,
+                                         stop_on=config.get("stop_on", "mse"),
                                          checkpoint={"config": config, "statistics": stats,
                                                      "normalization": meta["normalization"], "targets": meta["targets"],
                                                      "dataset": meta["dataset"]})

@@ -71,13 +71,13 @@ def run_take(model, seq: S.SequenceData, tk: S.Take, device, validity: Validity,
              dropped: np.ndarray | None = None, chunk: int = 256) -> TakeRun:
     """Every frame of one take, causally, as live. ``dropped`` (n,) bool marks extra frames as
     invalid (reason ``caller``), as calibration does to measure coasting."""
-    from .train_seq import _servo
+    from .train_seq import servo_inputs
 
     model.eval()
     reason = take_reasons(seq, tk, validity)
     if dropped is not None:
         reason[(reason == "") & dropped] = "caller"
-    servo = _servo(tk) if (model.use_servo and tk.servo is not None) else None
+    servo = servo_inputs(tk, model.servo_history) if (model.use_servo and tk.servo is not None) else None
     h, run0 = model.initial_state(1, device), torch.zeros(1, device=device)
     parts = []
     for a in range(0, len(tk.t), chunk):

@@ -23,6 +23,7 @@ def train(
     camera: str = typer.Option("cam0", help="Which camera's frames the seed's networks train on."),
     cameras: str = typer.Option("cam0,cam1", help="tipnet: the cameras to fuse, primary first (cam0 alone for a one-camera rig)."),
     servo: bool = typer.Option(None, "--servo/--no-servo", help="tipnet: use the servo angle (default: when the dataset has a servo log); --no-servo trains the vision-only variant."),
+    servo_history: bool = typer.Option(None, "--servo-history/--servo-angle", help="tipnet: read the servo angle's last 2 s (lags, changes, play operators, averages; the default) or the present angle alone."),
     temporal: str = typer.Option("gru", help="tipnet: gru (the recent past, state carried frame to frame) or none (each frame alone)."),
     orientation: bool = typer.Option(True, "--orientation/--no-orientation", help="tipnet: also estimate the tip's rotation."),
     input_norm: str = typer.Option("dataset", help="tipnet: dataset (standardise pixels with the training frames' statistics) or image (each image with its own mean and spread, for rigs whose lighting changes between takes)."),
@@ -42,7 +43,8 @@ def train(
                   seed=seed, camera=camera, batch_size=batch_size, lr=lr, patience=patience, resume=resume,
                   device=device, progress=sys.stderr.isatty(),
                   cameras=[c.strip() for c in cameras.split(",") if c.strip()], servo=servo, temporal=temporal,
-                  orientation=orientation, arch={"input_norm": input_norm})
+                  orientation=orientation,
+                  arch={"input_norm": input_norm, **({} if servo_history is None else {"servo_history": servo_history})})
     import os
 
     if int(os.environ.get("RANK", 0)) == 0:

@@ -16,7 +16,8 @@ texture it has. So TipNet
   heatmaps whose expected (u, v) image coordinates are features that move continuously with the
   base in the image (a fully connected head must learn that map, and under-reaches at the bends it
   saw least), beside a global average of the trunk's channels (brightness, leak light);
-- fuses the cameras and the servo angle (optional, normalised with training statistics) into one
+- fuses the cameras and the servo angle (optional, normalised with training statistics; with
+  ``servo_history`` the features of its last 2 s, see ``tipsense.servo_history``) into one
   per-frame embedding, and carries the recent past in a GRU cell whose state is an explicit input
   and output: the cost per new frame is constant, and an invalid frame (flash, gap) leaves the state
   untouched instead of being fed as if valid;
@@ -48,6 +49,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from ..servo_history import SERVO_HISTORY_SIZE
 
 
 def _levi_civita() -> torch.Tensor:
@@ -141,6 +144,7 @@ class TipNet(nn.Module):
         appearance: bool = True,
         input_norm: str = "dataset",
         novelty_image_stats: bool = True,
+        servo_history: bool = False,
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -150,7 +154,8 @@ class TipNet(nn.Module):
                         "strides": None if strides is None else [int(v) for v in strides],
                         "keypoints": int(keypoints), "hidden": int(hidden), "pool": int(pool), "stem": stem,
                         "appearance": bool(appearance), "input_norm": input_norm,
-                        "novelty_image_stats": bool(novelty_image_stats)}
+                        "novelty_image_stats": bool(novelty_image_stats),
+                        "servo_history": bool(servo_history) and bool(servo)}
         if temporal not in ("gru", "none"):
             raise ValueError(f"temporal must be 'gru' or 'none', got {temporal!r}")
         if outputs != 3:
@@ -191,7 +196,11 @@ class TipNet(nn.Module):
         self.novelty_size = self.features + (2 * self.cameras if self.image_stats else 0)
         # What a frame that must not be trusted contributes instead of its image features (learned).
         self.no_image = nn.Parameter(torch.zeros(self.features))
-        self.embed = nn.Sequential(nn.Linear(self.features + int(self.use_servo), hidden), nn.ReLU(inplace=True))
+        # The servo input: the present angle, or (servo_history) the features of its recent past
+        # (tipsense.servo_history: lags, changes, play operators, averages), each standardised.
+        self.servo_history = bool(servo_history) and self.use_servo
+        self.servo_size = (SERVO_HISTORY_SIZE if self.servo_history else 1) if self.use_servo else 0
+        self.embed = nn.Sequential(nn.Linear(self.features + self.servo_size, hidden), nn.ReLU(inplace=True))
         self.gru = nn.GRUCell(hidden, hidden) if temporal == "gru" else None
         # position (3), 6D rotation (6), log-sigma of position (3) and of orientation (1)
         n_out = 3 + 6 * self.orientation + 3 + 1
@@ -199,8 +208,9 @@ class TipNet(nn.Module):
         # Statistics of the training split (set by train before the first step; saved with the weights).
         self.register_buffer("image_mean", torch.zeros(()))
         self.register_buffer("image_std", torch.ones(()))
-        self.register_buffer("servo_mean", torch.zeros(()))
-        self.register_buffer("servo_std", torch.ones(()))
+        servo_shape = (self.servo_size,) if self.servo_history else ()
+        self.register_buffer("servo_mean", torch.zeros(servo_shape))
+        self.register_buffer("servo_std", torch.ones(servo_shape))
         self.register_buffer("target_mean", torch.zeros(3))
         self.register_buffer("target_std", torch.ones(3))
         # Set after training by tipsense.uncertainty.calibrate (validation split); until then the raw
@@ -218,8 +228,8 @@ class TipNet(nn.Module):
         with torch.no_grad():
             self.image_mean.fill_(float(image_mean))
             self.image_std.fill_(float(image_std))
-            self.servo_mean.fill_(float(servo_mean))
-            self.servo_std.fill_(float(servo_std))
+            self.servo_mean.copy_(torch.as_tensor(servo_mean, dtype=torch.float32).expand_as(self.servo_mean))
+            self.servo_std.copy_(torch.as_tensor(servo_std, dtype=torch.float32).expand_as(self.servo_std))
             self.target_mean.copy_(torch.as_tensor(target_mean, dtype=torch.float32))
             self.target_std.copy_(torch.as_tensor(target_std, dtype=torch.float32))
             self.sigma_scale.copy_(self.target_std)
@@ -291,15 +301,15 @@ class TipNet(nn.Module):
         return torch.maximum(d2[:, :self.features].mean(dim=1), d2[:, self.features:].mean(dim=1))
 
     def embed_frames(self, z: torch.Tensor, servo_deg: torch.Tensor | None, used: torch.Tensor) -> torch.Tensor:
-        """Image features (N, novelty_size; the network reads the first ``features``) + servo (N,)
-        -> (N, hidden); frames not ``used`` (0/1, (N,)) contribute the learned no-image vector
+        """Image features (N, novelty_size; the network reads the first ``features``) + servo (N,) or
+        (N, SERVO_HISTORY_SIZE) -> (N, hidden); frames not ``used`` (0/1, (N,)) contribute the learned no-image vector
         instead of their features."""
         u = used.reshape(-1, 1).to(z.dtype)
         z = u * z[:, :self.features] + (1 - u) * self.no_image
         if self.use_servo:
             if servo_deg is None:
                 raise ValueError("this TipNet was trained with the servo angle; pass servo_deg")
-            z = torch.cat([z, ((servo_deg.reshape(-1, 1) - self.servo_mean) / self.servo_std)], dim=1)
+            z = torch.cat([z, ((servo_deg.reshape(z.shape[0], -1) - self.servo_mean) / self.servo_std)], dim=1)
         return self.embed(z)
 
     def usable(self, novelty: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -337,7 +347,8 @@ class TipNet(nn.Module):
                 run0: torch.Tensor | None = None) -> TipNetOutput:
         """Windows of frames, run causally one step at a time, exactly as the live estimator does.
 
-        x01: (B, T, cameras, H, W) grey in [0, 1]; servo_deg: (B, T); valid: (B, T) bool.
+        x01: (B, T, cameras, H, W) grey in [0, 1]; servo_deg: (B, T), or (B, T, SERVO_HISTORY_SIZE)
+        features with ``servo_history``; valid: (B, T) bool.
         ``coast_limit``: after more than this many frames in a row that are not used, the state is
         reset to zero (from the next frame on), as the live estimator does; ``run0`` is the count
         carried in from the previous window of the same take. Returns a
@@ -348,7 +359,7 @@ class TipNet(nn.Module):
         valid = torch.ones(b, t, dtype=torch.bool, device=x01.device) if valid is None else valid
         novelty = self.novelty(z)
         used = self.usable(novelty, valid.reshape(-1))
-        e_all = self.embed_frames(z, None if servo_deg is None else servo_deg.reshape(b * t), used).reshape(b, t, -1)
+        e_all = self.embed_frames(z, None if servo_deg is None else servo_deg.reshape(b * t, -1), used).reshape(b, t, -1)
         used = used.reshape(b, t)
         h = self.initial_state(b, x01.device) if h0 is None else h0
         run = torch.zeros(b, device=x01.device) if run0 is None else run0  # frames in a row not used
