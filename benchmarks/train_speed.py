@@ -51,10 +51,10 @@ def tipnet_step(data: Path):
     takes = [seq.takes[t] for t in seq.trajectories]
     masks = [np.ones(len(tk.t), bool) for tk in takes]
     torch.manual_seed(0)
-    net = build_model("tipnet", input_size=seq.luma_size, servo=seq.has_servo)
-    net.set_statistics(**TS.statistics(seq, takes, masks))
+    net = build_model("tipnet", input_size=seq.luma_size, servo=seq.has_servo, **TS.NEW_RUN_ARCH)  # as train builds it
+    net.set_statistics(**TS.statistics(seq, takes, masks, net.servo_history))
     opt = torch.optim.Adam(net.parameters(), 2e-3)
-    batcher = TS.Batcher(seq, takes, masks, torch.device("cpu"))
+    batcher = TS.Batcher(seq, takes, masks, torch.device("cpu"), net.servo_history)
     rng = np.random.default_rng(0)
     jitter = TS.make_jitter(0.2, rng)
     per_step = 8  # windows, train's default batch
