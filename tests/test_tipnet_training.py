@@ -1,5 +1,6 @@
-"""TipNet's training loop: the weights it keeps are an average over the optimizer's steps, and a
-resumed run carries that average on instead of starting it again."""
+"""TipNet's training loop: the weights it keeps are an average over the optimizer's steps, a
+resumed run carries that average on instead of starting it again, and a new run reads the servo
+history and stops on position and orientation together."""
 
 from __future__ import annotations
 
@@ -38,6 +39,31 @@ def test_the_saved_model_is_the_weight_average_and_resume_carries_it_on(tiny_stu
     resumed = load_file(str(run / "checkpoint.safetensors"))
     # counted on from the first run's steps, not restarted at the resumed weights
     assert int(resumed["ema/n_averaged"]) > int(ckpt["ema/n_averaged"])
+
+
+def test_a_new_run_reads_the_servo_history_and_keeps_the_epoch_of_the_best_score(tiny_study, tmp_path_factory,
+                                                                               tmp_path):
+    """The defaults of a new run: the servo angle's recent past as input (statistics per feature,
+    recorded for export and the estimator), and early stopping on the validation score of position
+    and orientation together, the epoch kept being the one with the lowest score."""
+    from tipsense.servo_history import SERVO_HISTORY_SIZE
+
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    run = tmp_path / "run"
+    train(dataset, run, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=3, patience=50)
+    meta = json.loads((run / "model.json").read_text())
+    assert meta["arch"]["servo_history"] is True and meta["config"]["stop_on"] == "score"
+    assert meta["servo"]["history"] is True and len(meta["servo"]["std_deg"]) == SERVO_HISTORY_SIZE
+    with (run / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    scores = [float(r["val_score"]) for r in rows]
+    assert all(float(r["val_orientation_deg"]) > 0 for r in rows) and all(s > 0 for s in scores)
+    assert meta["training"]["best_epoch"] == 1 + scores.index(min(scores))
+    # the servo angle alone, on request: the input a model folder written before the history reads
+    old = tmp_path / "angle"
+    train(dataset, old, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=1,
+          arch={"servo_history": False})
+    assert json.loads((old / "model.json").read_text())["arch"]["servo_history"] is False
 
 
 def test_the_vision_probe_trains_beside_the_network_and_stays_out_of_the_model(tiny_study, tmp_path_factory,
