@@ -56,6 +56,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "vision-probe-2": ({}, {"AUX_VISION_WEIGHT": 2.0}),
     "servo-drift-0.3": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # the angle runs away from the images in 30 % of windows
     "servo-drift-0.5": ({}, {"SERVO_DRIFT_SHARE": 0.5}),
+    "servo-drop-0.3": ({}, {"SERVO_DROP_SHARE": 0.3}),  # no servo input in 30 % of windows
     "servo-angle": ({"arch": {"servo_history": False}}, {}),  # the present angle alone, not its recent past
     "stop-on-mse": ({}, {"STOP_ON": "mse"}),  # early stopping on the position MSE alone
     "servo-angle-stop-on-mse": ({"arch": {"servo_history": False}}, {"STOP_ON": "mse"}),  # the default before both
@@ -80,7 +81,7 @@ def main(argv=None) -> int:
     defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
                                             "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER",
                                             "AUX_VISION_WEIGHT", "WINDOW", "BURN_IN", "STOP_ON",
-                                            "SERVO_DRIFT_SHARE", "SERVO_DRIFT_MAX_DEG")}
+                                            "SERVO_DRIFT_SHARE", "SERVO_DRIFT_MAX_DEG", "SERVO_DROP_SHARE")}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

@@ -64,6 +64,11 @@ SERVO_SWAP_SHARE = 0.0
 # of the default over 16 runs on the two demo studies, better in 5 (docs/models.md).
 SERVO_DRIFT_SHARE = 0.0
 SERVO_DRIFT_MAX_DEG = 25.0
+# Modality dropout: in this share of windows the servo input is its training mean throughout (all
+# zeros once standardised), so the image features must carry the position by themselves there.
+# Off: at 0.3 it gave 1.02x the default's test MSE over 16 runs on the two demo studies, better in
+# 7, and the demo's contact take stayed at 350 mm² (docs/models.md).
+SERVO_DROP_SHARE = 0.0
 # How many times per epoch the windows cover each training frame (a vision path needs more steps
 # than the servo shortcut it would otherwise settle for; alone, 4 passes leaned on the servo harder).
 EPOCH_PASSES = 1
@@ -319,6 +324,10 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
                 servo[torch.from_numpy(swap)] = servo[torch.from_numpy(other)]
         if servo is not None and SERVO_DRIFT_SHARE > 0:
             servo = servo_drift(servo, rng, start=BURN_IN)
+        if servo is not None and SERVO_DROP_SHARE > 0:
+            servo = servo.clone()
+            drop = torch.from_numpy(np.flatnonzero(rng.random(servo.shape[0]) < SERVO_DROP_SHARE))
+            servo[drop] = model.servo_mean.to(servo.device)  # standardised: all zeros
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
         loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd)
