@@ -33,6 +33,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "default": ({}, {}),
     "servo-noise-low": ({}, {"SERVO_GAIN_SD": 0.02, "SERVO_OFFSET_SD_DEG": 1.0}),
     "servo-noise-off": ({}, {"SERVO_GAIN_SD": 0.0, "SERVO_OFFSET_SD_DEG": 0.0}),
+    "servo-noise-high": ({}, {"SERVO_GAIN_SD": 0.16, "SERVO_OFFSET_SD_DEG": 8.0}),  # twice the default's
     "no-dropped-runs": ({}, {"DROP_WINDOW_SHARE": 0.0}),
     "no-appearance": ({"arch": {"appearance": False}}, {}),
     "image-norm": ({"arch": {"input_norm": "image"}}, {}),  # each image standardised on its own
