@@ -62,6 +62,31 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "stop-on-mse": ({}, {"STOP_ON": "mse"}),  # early stopping on the position MSE alone
     "servo-angle-stop-on-mse": ({"arch": {"servo_history": False}}, {"STOP_ON": "mse"}),  # the default before both
     "no-temporal-stop-on-mse": ({"temporal": "none"}, {"STOP_ON": "mse"}),
+    # What limits the image path: vision alone, each frame alone, more steps, a wider trunk
+    "no-servo-no-temporal": ({"servo": False, "temporal": "none"}, {}),
+    "no-servo-passes-4": ({"servo": False}, {"EPOCH_PASSES": 4}),
+    "no-servo-wide": ({"servo": False, "arch": {"widths": [32, 64, 64]}}, {}),
+    "no-servo-map": ({"servo": False, "arch": {"spatial": "map"}}, {}),
+    "map": ({"arch": {"spatial": "map"}}, {}),
+    "no-servo-strides-422": ({"servo": False, "arch": {"strides": [4, 2, 2]}}, {}),  # for a 2x finer input
+    "strides-422": ({"arch": {"strides": [4, 2, 2]}}, {}),
+    "no-servo-no-orientation": ({"servo": False, "orientation": False}, {}),
+    "no-servo-no-dropped-runs": ({"servo": False}, {"DROP_WINDOW_SHARE": 0.0}),
+    "no-servo-one-camera": ({"servo": False, "cameras": ["cam0"]}, {}),
+    "no-servo-lr-1e-3": ({"servo": False, "lr": 1e-3}, {}),
+    "no-servo-no-ema": ({"servo": False}, {"EMA_DECAY": 0.0}),
+    "no-servo-image-norm": ({"servo": False, "arch": {"input_norm": "image"}}, {}),
+    "no-servo-jitter-0.5": ({"servo": False, "jitter": 0.5}, {}),
+    "no-servo-jitter-per-frame": ({"servo": False}, {"JITTER_PER_FRAME": True}),
+    "no-servo-wear-0.5": ({"servo": False}, {"WEAR_SHARE": 0.5}),
+    "no-servo-looks": ({"servo": False, "jitter": 0.6}, {"WEAR_SHARE": 0.7, "WEAR_KEEP": (-0.6, 1.0)}),
+    "looks": ({"jitter": 0.6}, {"WEAR_SHARE": 0.7, "WEAR_KEEP": (-0.6, 1.0)}),  # dark slits, wide exposure
+    "jitter-per-frame": ({}, {"JITTER_PER_FRAME": True}),
+    "wear-0.5": ({}, {"WEAR_SHARE": 0.5}),
+    "vision-warmup-8": ({}, {"SERVO_WARMUP_EPOCHS": 8}),  # the servo input held at its mean for 8 epochs
+    "feature-dropout-0.3": ({"arch": {"feature_dropout": 0.3}}, {}),
+    "weight-decay-0.05": ({}, {"WEIGHT_DECAY": 0.05}),
+    "vision-warmup-8-passes-2": ({}, {"SERVO_WARMUP_EPOCHS": 8, "EPOCH_PASSES": 2}),
 }
 
 
@@ -82,7 +107,9 @@ def main(argv=None) -> int:
     defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
                                             "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER",
                                             "AUX_VISION_WEIGHT", "WINDOW", "BURN_IN", "STOP_ON",
-                                            "SERVO_DRIFT_SHARE", "SERVO_DRIFT_MAX_DEG", "SERVO_DROP_SHARE")}
+                                            "SERVO_DRIFT_SHARE", "SERVO_DRIFT_MAX_DEG", "SERVO_DROP_SHARE",
+                                            "JITTER_PER_FRAME", "WEAR_SHARE", "WEAR_KEEP", "SERVO_WARMUP_EPOCHS",
+                                            "WEIGHT_DECAY")}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

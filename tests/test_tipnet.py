@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
@@ -29,9 +30,10 @@ def test_cameras_pair_within_half_a_frame_only():
     assert (np.abs(t1_gap[j[ok]] - t0[ok]) <= 0.5 / 30).all()
 
 
-def test_window_forward_equals_frame_by_frame_steps():
+@pytest.mark.parametrize("arch", [{}, {"spatial": "map"}], ids=["softargmax", "map"])
+def test_window_forward_equals_frame_by_frame_steps(arch):
     """Training runs windows; the live estimator runs one step at a time with explicit state."""
-    net = _net()
+    net = _net(**arch)
     rng = np.random.default_rng(0)
     frames = torch.from_numpy(rng.integers(0, 255, (1, 6, 2, 30, 40), dtype=np.uint8))
     servo = torch.tensor([[0.0, 10, 20, 30, 40, 50]])
@@ -97,13 +99,28 @@ def test_a_long_run_of_unused_frames_resets_the_state_and_an_unfamiliar_frame_is
 
 
 def test_single_camera_no_servo_no_temporal_variants_run():
-    for kw in ({"cameras": 1}, {"servo": False}, {"temporal": "none"}, {"orientation": False}, {"pool": 2}):
+    for kw in ({"cameras": 1}, {"servo": False}, {"temporal": "none"}, {"orientation": False}, {"pool": 2},
+               {"feature_dropout": 0.3}):
         net = _net(**kw)
         cams = net.cameras
         with torch.no_grad():
             pos, rot, h, *_ = net.step(torch.zeros(1, cams, 30, 40, dtype=torch.uint8),
                                        torch.zeros(1, 1) if net.use_servo else None, net.initial_state(), torch.ones(1))
         assert pos.shape == (1, 3) and rot.shape == (1, 3, 3) and torch.isfinite(pos).all(), kw
+
+
+def test_feature_dropout_is_recorded_and_acts_in_training_only():
+    net = _net(feature_dropout=0.5)
+    assert net.options["feature_dropout"] == 0.5 and "feature_dropout" not in _net().options
+    x = torch.rand(1, 3, 2, 30, 40)
+    servo = torch.tensor([[5.0, 15, 25]])
+    with torch.no_grad():
+        torch.testing.assert_close(net(x, servo).pos, net(x, servo).pos)  # eval: no dropout
+        net.train()
+        torch.manual_seed(1)
+        a = net(x, servo).pos
+        torch.manual_seed(2)
+        assert not torch.allclose(a, net(x, servo).pos)
 
 
 def test_rotation_from_6d_is_a_rotation_and_recovers_a_known_one():

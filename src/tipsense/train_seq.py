@@ -69,6 +69,14 @@ SERVO_DRIFT_MAX_DEG = 25.0
 # Off: at 0.3 it gave 1.02x the default's test MSE over 16 runs on the two demo studies, better in
 # 7, and the demo's contact take stayed at 350 mm² (docs/models.md).
 SERVO_DROP_SHARE = 0.0
+# A vision warm-up: for this many first epochs every window's servo input is its training mean, so
+# the image path learns the position before the servo shortcut is there to settle for; none of
+# those epochs can become the run's model. Off: 8 epochs gave 1.45x the default's test MSE over 8
+# runs on the two demo studies, better in 3 (docs/models.md).
+SERVO_WARMUP_EPOCHS = 0
+# Decoupled weight decay (AdamW) against memorising the few training takes; 0: plain Adam.
+# Off: 0.05 gave 1.03x over 7 of the same runs, better in 3.
+WEIGHT_DECAY = 0.0
 # How many times per epoch the windows cover each training frame (a vision path needs more steps
 # than the servo shortcut it would otherwise settle for; alone, 4 passes leaned on the servo harder).
 EPOCH_PASSES = 1
@@ -163,6 +171,23 @@ def _servo(tk: S.Take) -> np.ndarray:
     return sv
 
 
+# Measured and off (docs/models.md): a draw per frame instead of per window, and a worn look in a
+# share of the windows (the pattern's contrast against its blurred surround scaled by 0.3-1).
+JITTER_PER_FRAME = False
+WEAR_SHARE = 0.0
+WEAR_KEEP = (0.3, 1.0)  # below 0 the slits turn dark against their surround, as clogged ones do
+
+
+def _wear(y: torch.Tensor, pick: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """(N, C, H, W) frames with, where ``pick``, the fine pattern's contrast scaled by ``keep``:
+    a worn tube's slits and print fade into its surround."""
+    import kornia.filters as KF
+
+    soft = KF.gaussian_blur2d(y, (7, 7), (2.0, 2.0))
+    k = torch.where(pick, keep, torch.ones_like(keep)).view(-1, 1, 1, 1)
+    return (soft + k * (y - soft)).clamp(0.0, 1.0)
+
+
 def make_jitter(strength: float, rng: np.random.Generator):
     """Per-window brightness/contrast/gamma jitter of grey frames in [0, 1] (kornia), one draw per
     window: lighting changes between takes and rigs, not from one frame to the next."""
@@ -171,9 +196,11 @@ def make_jitter(strength: float, rng: np.random.Generator):
     import kornia.enhance as KE
 
     def apply(x: torch.Tensor) -> torch.Tensor:  # (B, T, cams, H, W) in [0, 1]
-        b = x.shape[0]
+        b = x.shape[0] * (x.shape[1] if JITTER_PER_FRAME else 1)
         draw = lambda lo, hi: torch.from_numpy(rng.uniform(lo, hi, b).astype(np.float32)).to(x.device)  # noqa: E731
-        y = x.reshape(b, -1, *x.shape[-2:])  # kornia's (B, C, H, W), one factor per window
+        y = x.reshape(b, -1, *x.shape[-2:])  # kornia's (B, C, H, W), one factor per window (or frame)
+        if WEAR_SHARE > 0:
+            y = _wear(y, draw(0.0, 1.0) < WEAR_SHARE, draw(*WEAR_KEEP))
         y = KE.adjust_gamma(y, torch.exp(draw(-strength, strength)))
         y = KE.adjust_contrast(y, draw(1 - strength, 1 + strength))
         y = KE.adjust_brightness(y, draw(-strength / 2, strength / 2))
@@ -324,9 +351,10 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
                 servo[torch.from_numpy(swap)] = servo[torch.from_numpy(other)]
         if servo is not None and SERVO_DRIFT_SHARE > 0:
             servo = servo_drift(servo, rng, start=BURN_IN)
-        if servo is not None and SERVO_DROP_SHARE > 0:
+        if servo is not None and (SERVO_DROP_SHARE > 0 or epoch < SERVO_WARMUP_EPOCHS):
             servo = servo.clone()
-            drop = torch.from_numpy(np.flatnonzero(rng.random(servo.shape[0]) < SERVO_DROP_SHARE))
+            share = 1.0 if epoch < SERVO_WARMUP_EPOCHS else SERVO_DROP_SHARE
+            drop = torch.from_numpy(np.flatnonzero(rng.random(servo.shape[0]) < share))
             servo[drop] = model.servo_mean.to(servo.device)  # standardised: all zeros
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
@@ -472,7 +500,8 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if probe is not None and resume and "probe" in saved_parts:
         probe.load_state_dict(saved_parts["probe"])
     params = list(net.parameters()) + ([] if probe is None else list(probe.parameters()))
-    optimizer = torch.optim.Adam(params, lr=config["lr"])
+    optimizer = (torch.optim.AdamW(params, lr=config["lr"], weight_decay=WEIGHT_DECAY) if WEIGHT_DECAY > 0
+                 else torch.optim.Adam(params, lr=config["lr"]))
     if resume:
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
@@ -524,6 +553,9 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             va = evaluate(judged, seq, takes, masks["val"], device)
             rec = {"epoch": epoch + 1, **tr, **va, "lr": optimizer.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
             history.append(rec)
+            if SERVO_WARMUP_EPOCHS and epoch == SERVO_WARMUP_EPOCHS:
+                # the first epoch with the servo: no vision-only epoch may become the run's model
+                state.update(best_val_mse=None, best_score=None, best_epoch=None, bad_epochs=0)
             stopped_early = record_epoch(work, net, optimizer, state=state, history=history, meta=meta,
                                          patience=config["patience"], world=1, device=device, judged=judged,
                                          extra={k: m for k, m in (("ema", ema), ("probe", probe)) if m is not None} or None,
@@ -531,6 +563,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
                                          checkpoint={"config": config, "statistics": stats,
                                                      "normalization": meta["normalization"], "targets": meta["targets"],
                                                      "dataset": meta["dataset"]})
+            stopped_early = stopped_early and epoch + 1 > SERVO_WARMUP_EPOCHS
             bar.update(ep_task, completed=epoch + 1,
                        description=f"train {config['model']}  train {tr['train_mse']:.3g} mm²  "
                                    f"val {va['val_mse']:.3g} mm²  best@{state['best_epoch']}")

@@ -145,6 +145,9 @@ class TipNet(nn.Module):
         input_norm: str = "dataset",
         novelty_image_stats: bool = True,
         servo_history: bool = False,
+        spatial: str = "softargmax",
+        map_channels: int = 8,
+        feature_dropout: float = 0.0,
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -156,6 +159,11 @@ class TipNet(nn.Module):
                         "appearance": bool(appearance), "input_norm": input_norm,
                         "novelty_image_stats": bool(novelty_image_stats),
                         "servo_history": bool(servo_history) and bool(servo)}
+        if spatial != "softargmax":  # recorded only when set, so older model.json files stay as they were
+            self.options.update({"spatial": spatial, "map_channels": int(map_channels)})
+        if feature_dropout:  # training only: image features dropped at random, against memorising each take's look
+            self.options["feature_dropout"] = float(feature_dropout)
+        self.feature_dropout = float(feature_dropout)
         if temporal not in ("gru", "none"):
             raise ValueError(f"temporal must be 'gru' or 'none', got {temporal!r}")
         if outputs != 3:
@@ -181,10 +189,19 @@ class TipNet(nn.Module):
         width, height = input_size
         with torch.no_grad():
             h, w = self.trunk(torch.zeros(1, 1, height // self.pool, width // self.pool)).shape[-2:]
-        self.keypoints = SpatialSoftArgmax(c_in, keypoints, (h, w))
+        if spatial == "softargmax":
+            self.keypoints = SpatialSoftArgmax(c_in, keypoints, (h, w))
+            spatial_size = 2 * keypoints
+        elif spatial == "map":
+            # the whole map, squeezed to a few channels and flattened: every cell keeps its place,
+            # as the seed's fully connected head reads it, at h*w*map_channels*hidden multiply-adds
+            self.keypoints = nn.Sequential(nn.Conv2d(c_in, map_channels, 1), nn.ReLU(inplace=True), nn.Flatten(1))
+            spatial_size = int(map_channels) * h * w
+        else:
+            raise ValueError(f"spatial must be 'softargmax' or 'map', got {spatial!r}")
         # appearance: the trunk's channel means beside the keypoints (brightness, leak light)
         self.appearance = bool(appearance)
-        per_camera = 2 * keypoints + (c_in if self.appearance else 0)
+        per_camera = spatial_size + (c_in if self.appearance else 0)
         self.features = self.cameras * per_camera  # image features per frame, all cameras
         # Novelty also watches each image's own mean and spread (a much brighter room must stand
         # out). A per-image standardised input hides them from the network; with the dataset's
@@ -306,6 +323,8 @@ class TipNet(nn.Module):
         instead of their features."""
         u = used.reshape(-1, 1).to(z.dtype)
         z = u * z[:, :self.features] + (1 - u) * self.no_image
+        if self.feature_dropout and self.training:
+            z = F.dropout(z, self.feature_dropout)
         if self.use_servo:
             if servo_deg is None:
                 raise ValueError("this TipNet was trained with the servo angle; pass servo_deg")
