@@ -62,14 +62,13 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "stop-on-mse": ({}, {"STOP_ON": "mse"}),  # early stopping on the position MSE alone
     "servo-angle-stop-on-mse": ({"arch": {"servo_history": False}}, {"STOP_ON": "mse"}),  # the default before both
     "no-temporal-stop-on-mse": ({"temporal": "none"}, {"STOP_ON": "mse"}),
-    # What limits the image path: vision alone, each frame alone, more steps, a wider trunk
+    # What limits the image path (docs/models.md, "What holds the image path back"): vision alone
+    # with each change, and a few of the changes with the servo
     "no-servo-no-temporal": ({"servo": False, "temporal": "none"}, {}),
     "no-servo-passes-4": ({"servo": False}, {"EPOCH_PASSES": 4}),
     "no-servo-wide": ({"servo": False, "arch": {"widths": [32, 64, 64]}}, {}),
     "no-servo-map": ({"servo": False, "arch": {"spatial": "map"}}, {}),
     "map": ({"arch": {"spatial": "map"}}, {}),
-    "no-servo-strides-422": ({"servo": False, "arch": {"strides": [4, 2, 2]}}, {}),  # for a 2x finer input
-    "strides-422": ({"arch": {"strides": [4, 2, 2]}}, {}),
     "no-servo-no-orientation": ({"servo": False, "orientation": False}, {}),
     "no-servo-no-dropped-runs": ({"servo": False}, {"DROP_WINDOW_SHARE": 0.0}),
     "no-servo-one-camera": ({"servo": False, "cameras": ["cam0"]}, {}),
@@ -81,12 +80,9 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "no-servo-wear-0.5": ({"servo": False}, {"WEAR_SHARE": 0.5}),
     "no-servo-looks": ({"servo": False, "jitter": 0.6}, {"WEAR_SHARE": 0.7, "WEAR_KEEP": (-0.6, 1.0)}),
     "looks": ({"jitter": 0.6}, {"WEAR_SHARE": 0.7, "WEAR_KEEP": (-0.6, 1.0)}),  # dark slits, wide exposure
-    "jitter-per-frame": ({}, {"JITTER_PER_FRAME": True}),
-    "wear-0.5": ({}, {"WEAR_SHARE": 0.5}),
     "vision-warmup-8": ({}, {"SERVO_WARMUP_EPOCHS": 8}),  # the servo input held at its mean for 8 epochs
     "feature-dropout-0.3": ({"arch": {"feature_dropout": 0.3}}, {}),
     "weight-decay-0.05": ({}, {"WEIGHT_DECAY": 0.05}),
-    "vision-warmup-8-passes-2": ({}, {"SERVO_WARMUP_EPOCHS": 8, "EPOCH_PASSES": 2}),
 }
 
 

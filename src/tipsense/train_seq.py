@@ -75,7 +75,7 @@ SERVO_DROP_SHARE = 0.0
 # runs on the two demo studies, better in 3 (docs/models.md).
 SERVO_WARMUP_EPOCHS = 0
 # Decoupled weight decay (AdamW) against memorising the few training takes; 0: plain Adam.
-# Off: 0.05 gave 1.03x over 7 of the same runs, better in 3.
+# Off: 0.05 gave 1.03x over the same 8 runs, better in 3.
 WEIGHT_DECAY = 0.0
 # How many times per epoch the windows cover each training frame (a vision path needs more steps
 # than the servo shortcut it would otherwise settle for; alone, 4 passes leaned on the servo harder).

@@ -159,7 +159,9 @@ class TipNet(nn.Module):
                         "appearance": bool(appearance), "input_norm": input_norm,
                         "novelty_image_stats": bool(novelty_image_stats),
                         "servo_history": bool(servo_history) and bool(servo)}
-        if spatial != "softargmax":  # recorded only when set, so older model.json files stay as they were
+        # measured and off (docs/models.md): the map head and feature dropout; recorded only when
+        # set, so older model.json files stay as they were
+        if spatial != "softargmax":
             self.options.update({"spatial": spatial, "map_channels": int(map_channels)})
         if feature_dropout:  # training only: image features dropped at random, against memorising each take's look
             self.options["feature_dropout"] = float(feature_dropout)
