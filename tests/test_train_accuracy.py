@@ -8,9 +8,10 @@ geometric mean over two trajectory splits, and at least 5x lower on each; lower 
 axis, and a lower Euclidean error than `werner`; the frame split's test error must be lower than
 the trajectory split's. Two splits, because a split has two test takes and which two moves the
 ratio 2-3x: 8.3x (split seed 0) and 22x (seed 1) with today's package builds, where seed 0 alone
-gave 11.1x a week earlier with the same code (other builds, perhaps another processor). Sized for the CI's 2 CPU cores: many short takes at a
-small camera size and a 64x64 network input (the same comparison at 224x224 is `tipsense
-reproduce`, whose table the report quotes).
+gave 11.1x a week earlier with the same code (other builds, perhaps another processor).
+
+Sized for the CI's 2 CPU cores: many short takes at a small camera size and a 64x64 network input
+(the same comparison at 224x224 is `tipsense reproduce`, whose table the report quotes).
 """
 
 from __future__ import annotations
