@@ -28,6 +28,11 @@ import tipsense.train_seq as TS
 from tipsense.evaluate import evaluate_run
 from tipsense.train import train
 
+# Each variant changes the default a new run gets (tipsense.train_seq.NEW_RUN_ARCH and constants);
+# figures in docs/models.md measured before a default changed say which default they varied.
+SOFTARGMAX_TRUNK = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "max_pools": None, "spatial": "softargmax"}
+POOLED_CONV5 = {"stem": "conv", "widths": [8, 16, 32], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
+
 # name -> (train() keyword arguments, tipsense.train_seq constants)
 VARIANTS: dict[str, tuple[dict, dict]] = {
     "default": ({}, {}),
@@ -83,6 +88,12 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "vision-warmup-8": ({}, {"SERVO_WARMUP_EPOCHS": 8}),  # the servo input held at its mean for 8 epochs
     "feature-dropout-0.3": ({"arch": {"feature_dropout": 0.3}}, {}),
     "weight-decay-0.05": ({}, {"WEIGHT_DECAY": 0.05}),
+    # the trunk (docs/models.md, "A max after each layer"): the former default's soft-argmax head on
+    # its strided trunk, and the pooled trunk behind a 5x5 stride-2 stem at 60x45 (half the speed)
+    "softargmax": ({"arch": SOFTARGMAX_TRUNK}, {}),
+    "no-servo-softargmax": ({"servo": False, "arch": SOFTARGMAX_TRUNK}, {}),
+    "pooled-conv5": ({"arch": POOLED_CONV5}, {}),
+    "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
 }
 
 

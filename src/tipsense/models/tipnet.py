@@ -10,12 +10,15 @@ texture it has. So TipNet
   as the whole of TipNet);
 - standardises the pixels with the training frames' statistics, or (``input_norm="image"``)
   each image with its own mean and spread, for rigs whose lighting changes between takes;
-- runs a shared three-layer trunk over every camera (a learned 4x4 patch projection, then a
-  stride-2 and a stride-1 3x3 convolution: 2.4 M multiply-adds per camera, a 15x11 map), then a
-  spatial soft-argmax: K learned
-  heatmaps whose expected (u, v) image coordinates are features that move continuously with the
-  base in the image (a fully connected head must learn that map, and under-reaches at the bends it
-  saw least), beside a global average of the trunk's channels (brightness, leak light);
+- runs a shared three-layer trunk over every camera. A new run (``train_seq.POOLED_TRUNK``) gets
+  a learned 4x4 patch projection, then two 3x3 convolutions each followed by a 2x2 max, as the
+  seed's networks have (1.6 M multiply-adds per camera, a 7x5 map), read flat (``spatial="flat"``:
+  every cell in its place). The constructor's defaults are the former trunk, which model folders
+  written before keep: a stride-2 and a stride-1 3x3 convolution after the stem (a 15x11 map) and
+  a spatial soft-argmax, K heatmaps whose expected (u, v) image coordinates are the features.
+  Vision alone, the soft-argmax trunk missed even its training takes; the maxes fixed that
+  (docs/models.md, "A max after each layer"). Beside either head, a global average of the trunk's
+  channels (brightness, leak light);
 - fuses the cameras and the servo angle (optional, normalised with training statistics; with
   ``servo_history`` the features of its last 2 s, see ``tipsense.servo_history``) into one
   per-frame embedding, and carries the recent past in a GRU cell whose state is an explicit input
@@ -148,6 +151,7 @@ class TipNet(nn.Module):
         spatial: str = "softargmax",
         map_channels: int = 8,
         feature_dropout: float = 0.0,
+        max_pools: tuple[int, ...] | None = None,
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -161,8 +165,12 @@ class TipNet(nn.Module):
                         "servo_history": bool(servo_history) and bool(servo)}
         # measured and off (docs/models.md): the map head and feature dropout; recorded only when
         # set, so older model.json files stay as they were
-        if spatial != "softargmax":
+        if spatial == "map":
             self.options.update({"spatial": spatial, "map_channels": int(map_channels)})
+        elif spatial != "softargmax":
+            self.options["spatial"] = spatial
+        if max_pools is not None:
+            self.options["max_pools"] = [int(v) for v in max_pools]
         if feature_dropout:  # training only: image features dropped at random, against memorising each take's look
             self.options["feature_dropout"] = float(feature_dropout)
         self.feature_dropout = float(feature_dropout)
@@ -177,15 +185,22 @@ class TipNet(nn.Module):
         self.input_norm = input_norm
         if stem not in ("conv", "patch4"):
             raise ValueError(f"stem must be 'conv' or 'patch4', got {stem!r}")
+        pools = tuple(max_pools) if max_pools is not None else (1,) * len(tuple(widths))
+        if len(pools) != len(tuple(widths)) or any(v not in (1, 2) for v in pools):
+            raise ValueError(f"max_pools needs a 1 (none) or 2 (2x2 max) per layer, got {max_pools!r}")
         layers, c_in = [], 1
         strides = tuple(strides) if strides is not None else (2,) * len(tuple(widths))
-        for i, (w, st) in enumerate(zip(tuple(widths), strides)):
+        for i, (w, st, mp) in enumerate(zip(tuple(widths), strides, pools)):
             if i == 0 and stem == "patch4":
                 # a learned 4x4 patch projection: every pixel feeds the first layer once (no
                 # averaging), at the cost of one small matrix product per patch
                 layers.append(nn.Sequential(nn.Conv2d(1, w, 4, stride=4, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)))
             else:
                 layers.append(_conv(c_in, w, 5 if i == 0 else 3, st))
+            if mp == 2:
+                # a 2x2 max after the layer, as the seed's networks have one after each: the
+                # strongest response in each cell survives a shift of a pixel and each take's texture
+                layers[-1].append(nn.MaxPool2d(2))
             c_in = w
         self.trunk = nn.Sequential(*layers)
         width, height = input_size
@@ -199,8 +214,13 @@ class TipNet(nn.Module):
             # as the seed's fully connected head reads it, at h*w*map_channels*hidden multiply-adds
             self.keypoints = nn.Sequential(nn.Conv2d(c_in, map_channels, 1), nn.ReLU(inplace=True), nn.Flatten(1))
             spatial_size = int(map_channels) * h * w
+        elif spatial == "flat":
+            # the trunk's last map as it is, every cell and channel in its place (the seed's FC
+            # head reads its map this way); meant for a small map (the pooled trunk's 7x5)
+            self.keypoints = nn.Flatten(1)
+            spatial_size = c_in * h * w
         else:
-            raise ValueError(f"spatial must be 'softargmax' or 'map', got {spatial!r}")
+            raise ValueError(f"spatial must be 'softargmax', 'map' or 'flat', got {spatial!r}")
         # appearance: the trunk's channel means beside the keypoints (brightness, leak light)
         self.appearance = bool(appearance)
         per_camera = spatial_size + (c_in if self.appearance else 0)
