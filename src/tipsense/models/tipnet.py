@@ -118,6 +118,17 @@ class SpatialSoftArgmax(nn.Module):
         return (p @ self.grid).flatten(1)  # (N, 2K)
 
 
+def _map_size(layers: list[nn.Module], input_size: tuple[int, int], pool: int) -> tuple[int, int]:
+    """(h, w) of the map after ``layers`` for an input of ``input_size`` (w, h), in eval mode so that
+    the trial leaves the BatchNorm statistics alone."""
+    trial = nn.Sequential(*layers).eval()
+    width, height = input_size
+    with torch.no_grad():
+        h, w = trial(torch.zeros(1, 1, height // pool, width // pool)).shape[-2:]
+    trial.train()
+    return int(h), int(w)
+
+
 def _conv(c_in: int, c_out: int, kernel: int, stride: int) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=kernel // 2, bias=False),
@@ -197,9 +208,10 @@ class TipNet(nn.Module):
                 layers.append(nn.Sequential(nn.Conv2d(1, w, 4, stride=4, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)))
             else:
                 layers.append(_conv(c_in, w, 5 if i == 0 else 3, st))
-            if mp == 2:
+            if mp == 2 and min(_map_size(layers, input_size, self.pool)) >= 2:
                 # a 2x2 max after the layer, as the seed's networks have one after each: the
                 # strongest response in each cell survives a shift of a pixel and each take's texture
+                # (a map already under 2 pixels, from a tiny test input, is not pooled further)
                 layers[-1].append(nn.MaxPool2d(2))
             c_in = w
         self.trunk = nn.Sequential(*layers)
