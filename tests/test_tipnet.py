@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from tipsense.models import build_model, rotation_from_6d
 from tipsense.sequences import _pair
+from tipsense.train_seq import POOLED_TRUNK
 
 
 def _net(**kw):
@@ -30,9 +31,7 @@ def test_cameras_pair_within_half_a_frame_only():
     assert (np.abs(t1_gap[j[ok]] - t0[ok]) <= 0.5 / 30).all()
 
 
-@pytest.mark.parametrize("arch", [{}, {"spatial": "map"},
-                                  {"stem": "conv", "strides": (2, 1, 1), "widths": (8, 16, 32), "max_pools": (2, 2, 2),
-                                   "spatial": "flat"}], ids=["softargmax", "map", "pooled-flat"])
+@pytest.mark.parametrize("arch", [{}, {"spatial": "map"}, POOLED_TRUNK], ids=["softargmax", "map", "pooled"])
 def test_window_forward_equals_frame_by_frame_steps(arch):
     """Training runs windows; the live estimator runs one step at a time with explicit state."""
     net = _net(**arch)

@@ -43,16 +43,18 @@ def test_the_saved_model_is_the_weight_average_and_resume_carries_it_on(tiny_stu
 
 def test_a_new_run_reads_the_servo_history_and_keeps_the_epoch_of_the_best_score(tiny_study, tmp_path_factory,
                                                                                tmp_path):
-    """The defaults of a new run: the servo angle's recent past as input (statistics per feature,
-    recorded for export and the estimator), and early stopping on the validation score of position
+    """The defaults of a new run: the pooled trunk, the servo angle's recent past as input
+    (statistics per feature, recorded for export and the estimator), and early stopping on the validation score of position
     and orientation together, the epoch kept being the one with the lowest score."""
     from tipsense.servo_history import SERVO_HISTORY_SIZE
+    from tipsense.train_seq import POOLED_TRUNK
 
     dataset = prepared_dataset(tmp_path_factory, tiny_study)
     run = tmp_path / "run"
     train(dataset, run, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=3, patience=50)
     meta = json.loads((run / "model.json").read_text())
     assert meta["arch"]["servo_history"] is True and meta["config"]["stop_on"] == "score"
+    assert {k: meta["arch"].get(k) for k in POOLED_TRUNK} == POOLED_TRUNK  # recorded, so the folder loads as trained
     assert meta["servo"]["history"] is True and len(meta["servo"]["std_deg"]) == SERVO_HISTORY_SIZE
     with (run / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))

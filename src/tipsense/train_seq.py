@@ -103,8 +103,10 @@ AUX_VISION_WEIGHT = 0.0
 # The pooled trunk with its map read flat, in place of the soft-argmax head: the 4x4 patch stem
 # (8 channels, 30x22), then two 3x3 layers (16 and 32 channels) each followed by a 2x2 max, and the
 # 7x5 map read cell by cell. At the same training speed it gave 0.56x, 0.93x and 0.74x the test MSE
-# on three splits of the demo's study, and vision alone fits unseen takes with it (72.6 against
-# 225.7 mm² on the demo's split; docs/models.md, "A max after each layer").
+# on three splits of the demo's study, 2.4x and 1.0x on two of the seed-1 study (geometric mean of
+# the five 0.99, of their sum 0.84), better on two of the three contact takes, and vision alone fits
+# unseen takes with it (72.6 against 225.7 mm² on the demo's split; docs/models.md, "A max after
+# each layer").
 POOLED_TRUNK = {"stem": "patch4", "widths": [8, 16, 32], "strides": [4, 1, 1], "max_pools": [1, 2, 2], "spatial": "flat"}
 NEW_RUN_ARCH = {"servo_history": True, **POOLED_TRUNK}
 # What early stopping watches in a new run: "score" (position and orientation together, see
