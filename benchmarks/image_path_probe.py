@@ -38,12 +38,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from tipsense import data as D
-from tipsense.models.tipnet import SpatialSoftArgmax
+from tipsense.models.tipnet import SpatialSoftArgmax, _conv
 from tipsense.sequences import open_sequences, read_luma
-
-
-def _block(c_in: int, c_out: int, kernel: int, stride: int) -> list[nn.Module]:
-    return [nn.Conv2d(c_in, c_out, kernel, stride, kernel // 2, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True)]
 
 
 class Probe(nn.Module):
@@ -54,7 +50,7 @@ class Probe(nn.Module):
         layers: list[nn.Module] = []
         if arch == "softargmax":
             layers = [nn.Conv2d(1, 16, 4, 4, bias=False), nn.BatchNorm2d(16), nn.ReLU(inplace=True),
-                      *_block(16, 32, 3, 2), *_block(32, 32, 3, 1)]
+                      _conv(16, 32, 3, 2), _conv(32, 32, 3, 1)]
             c, head = 32, "softargmax"
         else:
             widths = (8, 16, 32) if arch == "seedlike-narrow" else (16, 32, 64)
@@ -63,7 +59,7 @@ class Probe(nn.Module):
             c = 1
             for i, w in enumerate(widths):
                 stride = 2 if i == 0 or down == "stride" else 1
-                layers += _block(c, w, 5 if i == 0 else 3, stride)
+                layers.append(_conv(c, w, 5 if i == 0 else 3, stride))
                 if down != "stride":
                     layers.append(nn.MaxPool2d(2) if down == "max" else nn.AvgPool2d(2))
                 c = w

@@ -111,12 +111,8 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown variant {unknown[0]!r}; choose from {', '.join(VARIANTS)}")
     out = args.out or Path(tempfile.mkdtemp(prefix="tipnet_variants_"))
-    defaults = {k: getattr(TS, k) for k in ("SERVO_GAIN_SD", "SERVO_OFFSET_SD_DEG", "DROP_WINDOW_SHARE",
-                                            "SERVO_SWAP_SHARE", "EPOCH_PASSES", "EMA_DECAY", "AXIS_WEIGHT_POWER",
-                                            "AUX_VISION_WEIGHT", "WINDOW", "BURN_IN", "STOP_ON",
-                                            "SERVO_DRIFT_SHARE", "SERVO_DRIFT_MAX_DEG", "SERVO_DROP_SHARE",
-                                            "JITTER_PER_FRAME", "WEAR_SHARE", "WEAR_KEEP", "SERVO_WARMUP_EPOCHS",
-                                            "WEIGHT_DECAY")}
+    # every train_seq constant some variant sets, at its default: restored before each run and after
+    defaults = {k: getattr(TS, k) for k in sorted({k for _, constants in VARIANTS.values() for k in constants})}
     seeds = [int(v) for v in args.seeds.split(",")]
     rows = []
     for seed in seeds:

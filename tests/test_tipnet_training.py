@@ -44,8 +44,9 @@ def test_the_saved_model_is_the_weight_average_and_resume_carries_it_on(tiny_stu
 def test_a_new_run_reads_the_servo_history_and_keeps_the_epoch_of_the_best_score(tiny_study, tmp_path_factory,
                                                                                tmp_path):
     """The defaults of a new run: the pooled trunk, the servo angle's recent past as input
-    (statistics per feature, recorded for export and the estimator), and early stopping on the validation score of position
-    and orientation together, the epoch kept being the one with the lowest score."""
+    (statistics per feature, recorded for export and the estimator), and early stopping on the
+    validation score of position and orientation together, the epoch kept being the one with the
+    lowest score."""
     from tipsense.servo_history import SERVO_HISTORY_SIZE
     from tipsense.train_seq import POOLED_TRUNK
 
