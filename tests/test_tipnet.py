@@ -31,7 +31,8 @@ def test_cameras_pair_within_half_a_frame_only():
     assert (np.abs(t1_gap[j[ok]] - t0[ok]) <= 0.5 / 30).all()
 
 
-@pytest.mark.parametrize("arch", [{}, {"spatial": "map"}, POOLED_TRUNK], ids=["softargmax", "map", "pooled"])
+@pytest.mark.parametrize("arch", [{}, {"spatial": "map"}, POOLED_TRUNK, {**POOLED_TRUNK, "fusion": "gated"}],
+                         ids=["softargmax", "map", "pooled", "pooled-gated"])
 def test_window_forward_equals_frame_by_frame_steps(arch):
     """Training runs windows; the live estimator runs one step at a time with explicit state."""
     net = _net(**arch)
@@ -50,6 +51,28 @@ def test_window_forward_equals_frame_by_frame_steps(arch):
             torch.testing.assert_close(novelty, w.novelty[:, k], rtol=1e-5, atol=1e-5)
             assert (sigma > 0).all() and (sigma_deg > 0).all()
     torch.testing.assert_close(h, w.state)
+
+
+def test_the_gate_moves_the_estimate_to_the_camera_on_used_frames_only():
+    """fusion "gated": an open gate gives the camera-only estimate; a frame not used (a flash) keeps
+    the fused one, whatever the gate says, since its image tells nothing."""
+    net = _net(**POOLED_TRUNK, fusion="gated", servo_history=False)
+    rng = np.random.default_rng(3)
+    x = torch.from_numpy(rng.random((1, 3, 2, 30, 40), dtype=np.float32))
+    servo = torch.tensor([[5.0, 25, 45]])
+    valid = torch.tensor([[True, False, True]])
+    with torch.no_grad():
+        net.gate[-1].weight.zero_()
+        net.gate[-1].bias.fill_(30.0)  # sigmoid = 1: all the way to the camera
+        out = net(x, servo, valid)
+        fused, camera = out.experts[0, :, 0], out.experts[0, :, 1]
+        pos_std = (out.pos[0] - net.target_mean) / net.target_std
+        torch.testing.assert_close(pos_std[[0, 2]], camera[[0, 2]], rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(pos_std[1], fused[1], rtol=1e-5, atol=1e-5)
+        net.gate[-1].bias.fill_(-30.0)  # shut: the fused estimate everywhere
+        shut = net(x, servo, valid)
+        torch.testing.assert_close((shut.pos[0] - net.target_mean) / net.target_std, shut.experts[0, :, 0],
+                                   rtol=1e-5, atol=1e-5)
 
 
 def test_invalid_frame_leaves_the_state_alone_and_the_past_matters():

@@ -43,12 +43,13 @@ def test_the_saved_model_is_the_weight_average_and_resume_carries_it_on(tiny_stu
 
 def test_a_new_run_reads_the_servo_history_and_keeps_the_epoch_of_the_best_score(tiny_study, tmp_path_factory,
                                                                                tmp_path):
-    """The defaults of a new run: the pooled trunk, the servo angle's recent past as input
+    """The defaults of a new run: the pooled trunk with its camera-only estimate and gate, fitted
+    frame by frame first, the servo angle's recent past as input
     (statistics per feature, recorded for export and the estimator), and early stopping on the
     validation score of position and orientation together, the epoch kept being the one with the
     lowest score."""
     from tipsense.servo_history import SERVO_HISTORY_SIZE
-    from tipsense.train_seq import POOLED_TRUNK
+    from tipsense.train_seq import POOLED_TRUNK, VISION_PRETRAIN_EPOCHS
 
     dataset = prepared_dataset(tmp_path_factory, tiny_study)
     run = tmp_path / "run"
@@ -56,6 +57,7 @@ def test_a_new_run_reads_the_servo_history_and_keeps_the_epoch_of_the_best_score
     meta = json.loads((run / "model.json").read_text())
     assert meta["arch"]["servo_history"] is True and meta["config"]["stop_on"] == "score"
     assert {k: meta["arch"].get(k) for k in POOLED_TRUNK} == POOLED_TRUNK  # recorded, so the folder loads as trained
+    assert meta["arch"]["fusion"] == "gated" and meta["config"]["vision_pretrain_epochs"] == VISION_PRETRAIN_EPOCHS > 0
     assert meta["servo"]["history"] is True and len(meta["servo"]["std_deg"]) == SERVO_HISTORY_SIZE
     with (run / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -86,3 +88,21 @@ def test_the_vision_probe_trains_beside_the_network_and_stays_out_of_the_model(t
         assert not any(k.startswith("probe") for k in load_file(str(run / "model.safetensors")))
     assert probes[1e-3].keys() == {"0.weight", "0.bias", "2.weight", "2.bias"}
     assert not torch.equal(probes[1e-3]["0.weight"], probes[3e-3]["0.weight"])  # the optimizer steps it
+
+
+def test_vision_first_fits_the_camera_only_estimate_before_the_windows(tiny_study, tmp_path_factory, tmp_path,
+                                                                      monkeypatch):
+    """The image path is fitted frame by frame before the fused training: its error on the training
+    frames falls epoch by epoch, and a resumed run does not fit it again over trained weights."""
+    import tipsense.train_seq as TS
+
+    monkeypatch.setattr(TS, "VISION_PRETRAIN_EPOCHS", 4)
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    run = tmp_path / "run"
+    summary = train(dataset, run, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=1)
+    losses = summary["vision_pretrain_losses"]
+    assert len(losses) == 4 and losses[-1] < 0.7 * losses[0]
+    assert json.loads((run / "model.json").read_text())["config"]["vision_pretrain_epochs"] == 4
+    resumed = train(dataset, run, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=2,
+                    resume=True)
+    assert resumed["vision_pretrain_losses"] == []

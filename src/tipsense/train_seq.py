@@ -94,6 +94,19 @@ EMA_DECAY = 0.9
 # when contact makes the angle lie. Off: at weight 1 it gave 0.96x the test MSE over 16 runs on
 # the two demo studies, better in 8 (docs/models.md). 0: off.
 AUX_VISION_WEIGHT = 0.0
+# Vision first: before any window, this many epochs fit the image path alone, frame by frame (the
+# trunk and a camera-only head: fusion "gated"'s vision_head, else a throwaway probe), with batches
+# of VISION_PRETRAIN_BATCH single frames drawn from every training take. Trained only inside the
+# fused network, the image path learns little: the servo angle's history fits the training takes
+# within a few epochs, early stopping ends the run there, and the camera never has to say where
+# the tip is. The same trunk and head trained frame by frame fit unseen takes far better
+# (benchmarks/image_path_probe.py). 0: off.
+VISION_PRETRAIN_EPOCHS = 10
+VISION_PRETRAIN_BATCH = 32
+VISION_PRETRAIN_LR = 1e-3  # the seed's and the probe's rate for batches of single frames
+# fusion "gated" (TipNet's option): the weight of each expert's own standardised position MSE
+# (the fused estimate's and the camera-only one's) beside the loss on the gated output.
+EXPERT_WEIGHT = 1.0
 
 
 # Architecture options a new run gets unless told otherwise, where they differ from TipNet's
@@ -108,7 +121,7 @@ AUX_VISION_WEIGHT = 0.0
 # unseen takes with it (72.6 against 225.7 mm² on the demo's split; docs/models.md, "A max after
 # each layer").
 POOLED_TRUNK = {"stem": "patch4", "widths": [8, 16, 32], "strides": [4, 1, 1], "max_pools": [1, 2, 2], "spatial": "flat"}
-NEW_RUN_ARCH = {"servo_history": True, **POOLED_TRUNK}
+NEW_RUN_ARCH = {"servo_history": True, **POOLED_TRUNK, "fusion": "gated"}
 # What early stopping watches in a new run: "score" (position and orientation together, see
 # evaluate) or "mse" (the validation position MSE in mm², as runs before it did; a run's config
 # keeps its own). With the servo history the position fits within two or three epochs, and
@@ -250,7 +263,7 @@ def _gaussian_nll(err2: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     return 0.5 * (err2 / sigma.pow(2) + 2 * sigma.log())
 
 
-def _loss(out, xyz, rot_t, learn, tstd):
+def _loss(out, xyz, rot_t, learn, tstd, tmean=None):
     """Standardised position MSE plus rotation-matrix MSE over the frames in ``learn``, plus the
     Gaussian NLL of the same errors, detached, under the predicted sigmas (so the sigma head learns
     how large the errors are without pulling the estimates); also the per-axis squared-error sums
@@ -267,6 +280,12 @@ def _loss(out, xyz, rot_t, learn, tstd):
         sigma_rad = torch.deg2rad(out.sigma_deg)[..., None, None]
         nll = nll + _gaussian_nll(err_rot.detach(), sigma_rad).sum((-1, -2)) * 0.5  # 6 elements ~ 3 axes
     loss = loss + NLL_WEIGHT * (nll * w).sum() / (n * 6)
+    if out.experts is not None and tmean is not None:
+        # fusion "gated": each estimate the gate mixes must stand on its own, so that the camera-only
+        # one is worth falling back on where the servo lies
+        target = ((xyz - tmean) / tstd).unsqueeze(-2)  # (B, T, 1, 3)
+        err_e = (out.experts - target).pow(2).sum(-1).sum(-1)  # (B, T): both estimates, all axes
+        loss = loss + EXPERT_WEIGHT * (err_e * w).sum() / (n * 6)
     return loss, (err_pos * w.unsqueeze(-1)).sum((0, 1)).detach(), n.detach()
 
 
@@ -325,6 +344,44 @@ def _probe_loss(probe: nn.Module, out, xyz: torch.Tensor, learn: torch.Tensor, m
     return (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
 
 
+def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, lr: float,
+                    progress=None, task=None) -> list[float]:
+    """VISION_PRETRAIN_EPOCHS: ``epochs`` of the image path alone on single frames; returns each
+    epoch's standardised train MSE. The servo, the recent past and the head stay untouched."""
+    head = model.vision_head if model.gated else vision_probe(model).to(model.target_mean.device)
+    params = [p for m in (model.trunk, model.keypoints, head) for p in m.parameters()]
+    optimizer = torch.optim.Adam(params, lr=lr)
+    tmean, tstd = model.target_mean, model.target_std
+    model.train()
+    losses = []
+    for epoch in range(epochs):
+        rng = np.random.default_rng([seed, 11, epoch])
+        items = S.windows(batcher.takes, batcher.masks, 1, 0, rng=rng)
+        chunks = [items[i:i + VISION_PRETRAIN_BATCH] for i in range(0, len(items), VISION_PRETRAIN_BATCH)]
+        if progress is not None:
+            progress.reset(task, total=len(chunks), description=f"  frames (vision first, epoch {epoch + 1}/{epochs})")
+        total, count = 0.0, 0.0
+        for g in optimizer.param_groups:  # the same cosine decay as the main training
+            g["lr"] = lr * 0.5 * (1 + np.cos(np.pi * epoch / epochs))
+        for chunk in chunks:
+            x, _, _, learn, xyz, _ = batcher.batch(chunk, 1)
+            if jitter is not None:
+                x = jitter(x)
+            w = learn[:, 0].float()
+            z = model.image_features(x[:, 0])[:, :model.features]
+            err = (head(z) - (xyz[:, 0] - tmean) / tstd).pow(2).sum(-1)
+            loss = (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += float(loss.detach()) * float(w.sum())
+            count += float(w.sum())
+            if progress is not None:
+                progress.advance(task)
+        losses.append(total / max(count, 1.0))
+    return losses
+
+
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
                     servo_noise: bool = True, progress=None, task=None, ema=None, probe=None) -> dict[str, float]:
     model.train()
@@ -366,7 +423,7 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
             servo[drop] = model.servo_mean.to(servo.device)  # standardised: all zeros
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
-        loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd)
+        loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd, model.target_mean)
         if probe is not None:
             loss = loss + AUX_VISION_WEIGHT * _probe_loss(probe, out, xyz, learn, model)
         optimizer.zero_grad(set_to_none=True)
@@ -514,6 +571,15 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
     batcher = Batcher(seq, takes, masks["train"], device, net.servo_history)
+    if not resume:
+        config.setdefault("vision_pretrain_epochs", VISION_PRETRAIN_EPOCHS)
+    pretrain_losses = []
+    if not resume and config["vision_pretrain_epochs"] > 0:
+        with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=Console(stderr=True), disable=not progress, transient=True) as bar:
+            task = bar.add_task("  frames (vision first)", total=None)
+            pretrain_losses = pretrain_vision(net, batcher, epochs=int(config["vision_pretrain_epochs"]),
+                                              seed=config["seed"], jitter=jitter, lr=VISION_PRETRAIN_LR, progress=bar, task=task)
     ema = weight_average(net)
     if ema is not None and resume and "ema" in saved_parts:
         ema.load_state_dict(saved_parts["ema"])  # a checkpoint without the average starts one from its weights
@@ -579,7 +645,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     return {"run": str(out), "epochs_run": state["epoch"], "best_epoch": state["best_epoch"],
             "best_val_mse": state["best_val_mse"], "stopped_early": stopped_early,
             "seconds": time.perf_counter() - t_all, "train_frames": counts["train"], "history": history,
-            "calibration": calibration}
+            "calibration": calibration, "vision_pretrain_losses": pretrain_losses}
 
 
 def finish(work: Path | None, net, seq: S.SequenceData, takes: list[S.Take], masks: dict, device, *, seed: int):

@@ -100,6 +100,9 @@ class TipNetOutput(NamedTuple):
     used: torch.Tensor  # (...,) 1 where the frame updated the state (valid and familiar), else 0
     run: torch.Tensor  # (B,) frames in a row not used, at the end (carry it into the next window)
     features: torch.Tensor | None = None  # (B, T, features) the image features the network reads (forward only)
+    # (B, T, 2, 3) with fusion "gated" (forward only): the standardised positions of the fused
+    # estimate and of the camera-only one, before the gate mixes them (training supervises both)
+    experts: torch.Tensor | None = None
 
 
 class SpatialSoftArgmax(nn.Module):
@@ -163,6 +166,7 @@ class TipNet(nn.Module):
         map_channels: int = 8,
         feature_dropout: float = 0.0,
         max_pools: tuple[int, ...] | None = None,
+        fusion: str = "single",
     ):
         super().__init__()
         # every architecture option, as model.json's "arch" records it (so a run folder keeps loading
@@ -182,6 +186,8 @@ class TipNet(nn.Module):
             self.options["spatial"] = spatial
         if max_pools is not None:
             self.options["max_pools"] = [int(v) for v in max_pools]
+        if fusion != "single":
+            self.options["fusion"] = fusion
         if feature_dropout:  # training only: image features dropped at random, against memorising each take's look
             self.options["feature_dropout"] = float(feature_dropout)
         self.feature_dropout = float(feature_dropout)
@@ -256,6 +262,17 @@ class TipNet(nn.Module):
         # position (3), 6D rotation (6), log-sigma of position (3) and of orientation (1)
         n_out = 3 + 6 * self.orientation + 3 + 1
         self.head = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, n_out))
+        # fusion "gated": a second estimate from this frame's image features alone (no servo, no
+        # recent past), and a per-axis gate that moves the fused estimate towards it. The gate reads
+        # how far the two disagree, which is what contact looks like from inside: the servo angle's
+        # history says one pose, the camera another. Where the servo lies, a camera-only estimate
+        # held apart is what the output can fall back on.
+        if fusion not in ("single", "gated"):
+            raise ValueError(f"fusion must be 'single' or 'gated', got {fusion!r}")
+        self.gated = fusion == "gated"
+        if self.gated:
+            self.vision_head = nn.Sequential(nn.Linear(self.features, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
+            self.gate = nn.Sequential(nn.Linear(2 * hidden + 6, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
         # Statistics of the training split (set by train before the first step; saved with the weights).
         self.register_buffer("image_mean", torch.zeros(()))
         self.register_buffer("image_std", torch.ones(()))
@@ -355,15 +372,24 @@ class TipNet(nn.Module):
         """Image features (N, novelty_size; the network reads the first ``features``) + servo (N,) or
         (N, SERVO_HISTORY_SIZE) -> (N, hidden); frames not ``used`` (0/1, (N,)) contribute the learned no-image vector
         instead of their features."""
-        u = used.reshape(-1, 1).to(z.dtype)
-        z = u * z[:, :self.features] + (1 - u) * self.no_image
-        if self.feature_dropout and self.training:
-            z = F.dropout(z, self.feature_dropout)
+        z = self.masked_features(z, used)
         if self.use_servo:
             if servo_deg is None:
                 raise ValueError("this TipNet was trained with the servo angle; pass servo_deg")
             z = torch.cat([z, ((servo_deg.reshape(z.shape[0], -1) - self.servo_mean) / self.servo_std)], dim=1)
         return self.embed(z)
+
+    def masked_features(self, z: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
+        """The image features the network reads: a frame's own where ``used``, else the learned no-image vector."""
+        u = used.reshape(-1, 1).to(z.dtype)
+        z = u * z[:, :self.features] + (1 - u) * self.no_image
+        if self.feature_dropout and self.training:
+            z = F.dropout(z, self.feature_dropout)
+        return z
+
+    def vision_estimate(self, z: torch.Tensor, used: torch.Tensor) -> torch.Tensor | None:
+        """fusion "gated": the standardised position (N, 3) from each frame's image features alone; else None."""
+        return self.vision_head(self.masked_features(z, used)) if self.gated else None
 
     def usable(self, novelty: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """1 where a frame is valid and no further from the training frames than the limit."""
@@ -377,10 +403,24 @@ class TipNet(nn.Module):
         v = used.reshape(-1, 1).to(h.dtype)
         return v * h_new + (1 - v) * h
 
-    def readout(self, e: torch.Tensor, h: torch.Tensor):
-        """-> position (N, 3) mm, rotation (N, 3, 3) or None, sigma (N, 3) mm, sigma (N,) degrees."""
+    def readout(self, e: torch.Tensor, h: torch.Tensor, vision: torch.Tensor | None = None,
+                used: torch.Tensor | None = None, experts: list | None = None):
+        """-> position (N, 3) mm, rotation (N, 3, 3) or None, sigma (N, 3) mm, sigma (N,) degrees.
+
+        ``vision`` (fusion "gated"): :meth:`vision_estimate` of the same frames, mixed in by the gate
+        where the frame is ``used`` (an unused frame's camera says nothing); ``experts``, when a list,
+        gets the (N, 2, 3) standardised fused and camera-only positions."""
         out = self.head(torch.cat([e, h], dim=1))
-        pos = out[:, :3] * self.target_std + self.target_mean
+        pos_std = out[:, :3]
+        if vision is not None:
+            gap = (vision - pos_std).pow(2)
+            g = torch.sigmoid(self.gate(torch.cat([e, h, vision, gap], dim=1)))
+            if used is not None:
+                g = g * used.reshape(-1, 1).to(g.dtype)
+            if experts is not None:
+                experts.append(torch.stack([pos_std, vision], dim=1))
+            pos_std = pos_std + g * (vision - pos_std)
+        pos = pos_std * self.target_std + self.target_mean
         k = 3
         rot = None
         if self.orientation:
@@ -413,19 +453,21 @@ class TipNet(nn.Module):
         novelty = self.novelty(z)
         used = self.usable(novelty, valid.reshape(-1))
         e_all = self.embed_frames(z, None if servo_deg is None else servo_deg.reshape(b * t, -1), used).reshape(b, t, -1)
+        v_all = self.vision_estimate(z, used)
+        v_all = None if v_all is None else v_all.reshape(b, t, 3)
         used = used.reshape(b, t)
         h = self.initial_state(b, x01.device) if h0 is None else h0
         run = torch.zeros(b, device=x01.device) if run0 is None else run0  # frames in a row not used
-        outs = []
+        outs, experts = [], []
         for k in range(t):
             h = self.update(e_all[:, k], h, used[:, k])
-            outs.append(self.readout(e_all[:, k], h))
+            outs.append(self.readout(e_all[:, k], h, None if v_all is None else v_all[:, k], used[:, k], experts))
             run = (run + 1) * (1 - used[:, k])
             if coast_limit is not None:
                 h = h * (run <= coast_limit).to(h.dtype).reshape(-1, 1)
         pos, rot, sig, sig_r = (torch.stack(part, 1) if part[0] is not None else None for part in zip(*outs))
         return TipNetOutput(pos, rot, h, sig, sig_r, novelty.reshape(b, t), used, run,
-                            z[:, :self.features].reshape(b, t, -1))
+                            z[:, :self.features].reshape(b, t, -1), torch.stack(experts, 1) if experts else None)
 
     def step(self, frames_u8: torch.Tensor, servo_deg: torch.Tensor | None, h: torch.Tensor, valid: torch.Tensor):
         """One live frame: (1, cameras, H, W) uint8 -> position (1, 3) mm, rotation (1, 3, 3), state,
@@ -438,7 +480,7 @@ class TipNet(nn.Module):
         used = self.usable(novelty, valid)
         e = self.embed_frames(z, servo_deg, used)
         h = self.update(e, h, used)
-        pos, rot, sig, sig_r = self.readout(e, h)
+        pos, rot, sig, sig_r = self.readout(e, h, self.vision_estimate(z, used), used)
         if rot is None:
             rot = torch.eye(3, device=pos.device).expand(pos.shape[0], 3, 3)
         return pos, rot, h, sig, sig_r, novelty
