@@ -93,15 +93,15 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "softargmax": ({"arch": SOFTARGMAX_TRUNK}, {}),
     "no-servo-softargmax": ({"servo": False, "arch": SOFTARGMAX_TRUNK}, {}),
     "pooled-conv5": ({"arch": POOLED_CONV5}, {}),
-    "gated": ({"arch": {"fusion": "gated"}}, {}),  # a camera-only estimate beside the fused one, mixed by a learned gate
     "batch-2": ({"batch_size": 2}, {}),  # windows of 2 a step: 4x the steps of an epoch
-    "gated-passes-4": ({"arch": {"fusion": "gated"}}, {"EPOCH_PASSES": 4}),
-    "vision-first-10": ({}, {"VISION_PRETRAIN_EPOCHS": 10}),  # the image path fitted frame by frame first
-    "gated-vision-first-10": ({"arch": {"fusion": "gated"}}, {"VISION_PRETRAIN_EPOCHS": 10}),
-    "no-servo-vision-first-10": ({"servo": False}, {"VISION_PRETRAIN_EPOCHS": 10}),
-    "gated-vision-first-5": ({"arch": {"fusion": "gated"}}, {"VISION_PRETRAIN_EPOCHS": 5}),
-    "single-fusion": ({"arch": {"fusion": "single"}}, {"VISION_PRETRAIN_EPOCHS": 0}),  # the default before the gate and vision first
-    "gated-expert-0.5": ({"arch": {"fusion": "gated"}}, {"EXPERT_WEIGHT": 0.5}),
+    # the default's camera-only estimate and gate, and its vision first, one at a time
+    "pooled": ({"arch": {"fusion": "single"}}, {"VISION_PRETRAIN_EPOCHS": 0}),  # the default before both
+    "no-vision-first": ({}, {"VISION_PRETRAIN_EPOCHS": 0}),  # the gate, trained with the windows alone
+    "single-fusion": ({"arch": {"fusion": "single"}}, {}),  # vision first, no camera-only estimate
+    "vision-first-5": ({}, {"VISION_PRETRAIN_EPOCHS": 5}),
+    "servo-drift-0.3-gated": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # lying angles teach the gate when to open?
+    "gate-fit-val": ({}, {"FIT_GATE_ON_VAL": True}),  # the gate refitted on the validation takes after training
+    "expert-weight-0.5": ({}, {"EXPERT_WEIGHT": 0.5}),
     "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
 }
 

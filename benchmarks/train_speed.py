@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from tipsense import data as D  # noqa: E402
 from tipsense.models import build_model  # noqa: E402
+from tipsense import train_seq as TS  # noqa: E402
 from tipsense.preprocess import normalize, to_unit_float  # noqa: E402
 from tipsense.train import _jitter, make_jitter  # noqa: E402
 
@@ -45,7 +46,6 @@ def tipnet_step(data: Path):
     """One TipNet training step on a batch of windows, as train_seq trains it; returns (step,
     scored samples per step)."""
     from tipsense import sequences as S
-    from tipsense import train_seq as TS
 
     seq = S.open_sequences(data)
     takes = [seq.takes[t] for t in seq.trajectories]
@@ -66,15 +66,22 @@ def tipnet_step(data: Path):
         x, servo, valid, learn, xyz, rot = batcher.batch(items, TS.WINDOW)
         learn[:, :TS.BURN_IN] = False
         out = net(jitter(x), servo, valid)
-        loss, _, _ = TS._loss(out, xyz, rot, learn, net.target_std)
+        loss, _, _ = TS._loss(out, xyz, rot, learn, net.target_std, net.target_mean)
         opt.zero_grad()
         loss.backward()
         opt.step()
         if ema is not None:  # training keeps the average of the weights after every step
             ema.update_parameters(net)
 
+    head = TS.vision_head_for(net)
+    vision_opt = torch.optim.Adam(TS.vision_parameters(net, head), TS.VISION_PRETRAIN_LR)
+
+    def vision_step(i):  # vision first: single frames through the image path and its head
+        items = [(int(rng.integers(len(takes))), int(rng.integers(0, len(takes[0].t)))) for _ in range(TS.VISION_PRETRAIN_BATCH)]
+        TS.vision_step(net, head, vision_opt, batcher, items, jitter)
+
     # a window's burn-in frames are computed but not scored: count only the scored samples
-    return step, per_step * (TS.WINDOW - TS.BURN_IN)
+    return step, per_step * (TS.WINDOW - TS.BURN_IN), vision_step
 
 
 def main() -> None:
@@ -128,16 +135,17 @@ def main() -> None:
         loss.backward()
         opt.step()
 
-    tip_step, tip_samples = tipnet_step(a.data)
+    tip_step, tip_samples, tip_vision_step = tipnet_step(a.data)
     # interleaved, so a change in the shared machine's load hits both models alike
     r_load = rate(load, a.batches * 4, B)
     r_jit = rate(jit, a.batches, B)
     r_step = rate(step, a.batches, B)
-    r_step_j, r_tip = [], []
+    r_step_j, r_tip, r_vis = [], [], []
     for _ in range(2):
         r_step_j.append(rate(lambda i: step(i, True), a.batches // 2 or 1, B))
         r_tip.append(rate(tip_step, a.batches // 2 or 1, tip_samples))
-    r_step_j, r_tip = float(np.median(r_step_j)), float(np.median(r_tip))
+        r_vis.append(rate(tip_vision_step, a.batches // 2 or 1, TS.VISION_PRETRAIN_BATCH))
+    r_step_j, r_tip, r_vis = float(np.median(r_step_j)), float(np.median(r_tip)), float(np.median(r_vis))
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads, images {ds.image_size[0]}x{ds.image_size[1]}, batch {B}")
     print(f"loader alone (memmap gather + to_unit_float + normalize): {r_load:9.0f} samples/s")
@@ -145,13 +153,17 @@ def main() -> None:
     print(f"SimpleCNN train step, no jitter:                           {r_step:9.1f} samples/s")
     print(f"SimpleCNN train step, with jitter (the recipe):            {r_step_j:9.1f} samples/s")
     print(f"TipNet train step (2 cameras + servo, jitter, windows):   {r_tip:9.1f} samples/s")
-    print(f"loader / train step: {r_load / r_step_j:.0f}x;  TipNet / SimpleCNN: {r_tip / r_step_j:.1f}x")
+    print(f"TipNet vision first (2 cameras, single frames, jitter):   {r_vis:9.1f} samples/s")
+    print(f"loader / train step: {r_load / r_step_j:.0f}x;  TipNet / SimpleCNN: {r_tip / r_step_j:.1f}x "
+          f"(vision first {r_vis / r_step_j:.1f}x)")
     print(json.dumps({"benchmark": "train_speed", "model": "simplecnn", "batch_size": B,
                       "image_size": list(ds.image_size), "threads": torch.get_num_threads(),
                       "loader_samples_per_s": r_load, "jitter_samples_per_s": r_jit,
                       "train_samples_per_s": r_step, "train_with_jitter_samples_per_s": r_step_j,
                       "loader_over_train": r_load / r_step_j,
-                      "tipnet_train_samples_per_s": r_tip, "tipnet_over_simplecnn": r_tip / r_step_j}))
+                      "tipnet_train_samples_per_s": r_tip, "tipnet_over_simplecnn": r_tip / r_step_j,
+                      "tipnet_vision_first_samples_per_s": r_vis,
+                      "tipnet_vision_first_over_simplecnn": r_vis / r_step_j}))
     if tmp is not None:
         tmp.cleanup()
 

@@ -106,3 +106,28 @@ def test_vision_first_fits_the_camera_only_estimate_before_the_windows(tiny_stud
     resumed = train(dataset, run, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=2,
                     resume=True)
     assert resumed["vision_pretrain_losses"] == []
+
+
+def test_the_gate_refitted_on_validation_takes_fits_them_better(tiny_study, tmp_path_factory, tmp_path):
+    """FIT_GATE_ON_VAL's refit (tipsense.gate_fit): the two estimates fixed, the gate alone moves,
+    and the validation error it reports after is no worse than before."""
+    import numpy as np
+
+    from tipsense import sequences as S
+    from tipsense.data import read_split
+    from tipsense.gate_fit import fit_gate
+    from tipsense.models.registry import load_model
+
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    run = tmp_path / "run"
+    train(dataset, run, model="tipnet", split="trajectory", seed=0, device="cpu", progress=False, epochs=1)
+    net, meta = load_model(run)
+    seq = S.open_sequences(dataset, tuple(meta["input"]["cameras"]))
+    takes = [seq.takes[t] for t in seq.trajectories]
+    val = [S.part_mask(tk, read_split(run / "split.json"), "val") for tk in takes]
+    before = {k: v.clone() for k, v in net.state_dict().items()}
+    report = fit_gate(net, seq, takes, val, "cpu")
+    assert report["fitted"] and report["val_mse_after_mm2"] <= report["val_mse_before_mm2"]
+    changed = {k for k, v in net.state_dict().items() if not torch.equal(v, before[k])}
+    assert changed and all(k.startswith("gate.") for k in changed)
+    assert all(0.0 <= g <= 1.0 for g in report["mean_gate"]) and np.isfinite(report["val_mse_after_mm2"])

@@ -102,6 +102,11 @@ AUX_VISION_WEIGHT = 0.0
 # the tip is. The same trunk and head trained frame by frame fit unseen takes far better
 # (benchmarks/image_path_probe.py). 0: off.
 VISION_PRETRAIN_EPOCHS = 10
+# fusion "gated": refit the gate on the validation takes after training (tipsense.gate_fit), where
+# the two estimates disagree as they will on takes never seen. Off: on three trained runs it moved
+# the test MSE from 113.5 to 107.6, 397.2 to 493.0 and 243.6 to 222.8 mm² (two validation takes
+# are too few to learn when to trust which; docs/models.md).
+FIT_GATE_ON_VAL = False
 VISION_PRETRAIN_BATCH = 32
 VISION_PRETRAIN_LR = 1e-3  # the seed's and the probe's rate for batches of single frames
 # fusion "gated" (TipNet's option): the weight of each expert's own standardised position MSE
@@ -348,10 +353,8 @@ def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, 
                     progress=None, task=None) -> list[float]:
     """VISION_PRETRAIN_EPOCHS: ``epochs`` of the image path alone on single frames; returns each
     epoch's standardised train MSE. The servo, the recent past and the head stay untouched."""
-    head = model.vision_head if model.gated else vision_probe(model).to(model.target_mean.device)
-    params = [p for m in (model.trunk, model.keypoints, head) for p in m.parameters()]
-    optimizer = torch.optim.Adam(params, lr=lr)
-    tmean, tstd = model.target_mean, model.target_std
+    head = vision_head_for(model)
+    optimizer = torch.optim.Adam(vision_parameters(model, head), lr=lr)
     model.train()
     losses = []
     for epoch in range(epochs):
@@ -364,22 +367,38 @@ def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, 
         for g in optimizer.param_groups:  # the same cosine decay as the main training
             g["lr"] = lr * 0.5 * (1 + np.cos(np.pi * epoch / epochs))
         for chunk in chunks:
-            x, _, _, learn, xyz, _ = batcher.batch(chunk, 1)
-            if jitter is not None:
-                x = jitter(x)
-            w = learn[:, 0].float()
-            z = model.image_features(x[:, 0])[:, :model.features]
-            err = (head(z) - (xyz[:, 0] - tmean) / tstd).pow(2).sum(-1)
-            loss = (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            total += float(loss.detach()) * float(w.sum())
-            count += float(w.sum())
+            loss, n = vision_step(model, head, optimizer, batcher, chunk, jitter)
+            total += loss * n
+            count += n
             if progress is not None:
                 progress.advance(task)
         losses.append(total / max(count, 1.0))
     return losses
+
+
+def vision_parameters(model, head: nn.Module) -> list:
+    """What vision first trains: the trunk, the spatial head and the camera-only head."""
+    return [p for m in (model.trunk, model.keypoints, head) for p in m.parameters()]
+
+
+def vision_head_for(model) -> nn.Module:
+    """The camera-only head vision first trains: fusion "gated"'s own, else a throwaway probe."""
+    return model.vision_head if model.gated else vision_probe(model).to(model.target_mean.device)
+
+
+def vision_step(model, head: nn.Module, optimizer, batcher: Batcher, chunk: list[tuple[int, int]], jitter):
+    """One step of vision first on the single frames ``chunk``; returns (standardised MSE, frames scored)."""
+    x, _, _, learn, xyz, _ = batcher.batch(chunk, 1)
+    if jitter is not None:
+        x = jitter(x)
+    w = learn[:, 0].float()
+    z = model.image_features(x[:, 0])[:, :model.features]
+    err = (head(z) - (xyz[:, 0] - model.target_mean) / model.target_std).pow(2).sum(-1)
+    loss = (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach()), float(w.sum())
 
 
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
@@ -653,15 +672,19 @@ def finish(work: Path | None, net, seq: S.SequenceData, takes: list[S.Take], mas
     thresholds, novelty; see tipsense.uncertainty), written back as the run's model."""
     from safetensors.torch import load_file
 
+    from .gate_fit import fit_gate
     from .train import _save_model_atomic
     from .uncertainty import calibrate
 
     if work is None:
         return None
     net.load_state_dict({k: v.to(device) for k, v in load_file(str(work / "model.safetensors")).items()})
+    gate = fit_gate(net, seq, takes, masks["val"], device, seed=seed) if FIT_GATE_ON_VAL else {}
     validity, report = calibrate(net, seq, takes, masks, device, seed=seed)
     meta = json.loads((work / "model.json").read_text())
     meta.pop("schema", None)
+    if gate:
+        meta["gate"] = {"fitted_on": "validation split", **gate}
     meta["validity"] = validity.to_json()
     meta["uncertainty"] = {"sigma": "one standard deviation per axis (mm) and of the orientation (deg), "
                                     "calibrated on the validation split", **report}

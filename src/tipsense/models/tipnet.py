@@ -24,6 +24,13 @@ texture it has. So TipNet
   per-frame embedding, and carries the recent past in a GRU cell whose state is an explicit input
   and output: the cost per new frame is constant, and an invalid frame (flash, gap) leaves the state
   untouched instead of being fed as if valid;
+- (``fusion="gated"``, a new run's default) keeps a second, camera-only position estimate from
+  each frame's image features alone, and a per-axis gate that moves the fused estimate towards it,
+  reading only how far the two disagree. Under contact the servo angle lies and the fused estimate
+  follows it; the camera-only one does not. Trained with the image path fitted frame by frame first
+  (``train_seq.VISION_PRETRAIN_EPOCHS``) and both estimates supervised, the gate settles near one
+  half: the output is about the mean of the two, whose errors partly cancel (docs/models.md,
+  "A camera-only estimate beside the fused one");
 - predicts the tip position (mm, de-standardised inside the network) and its orientation as a 6D
   rotation (two matrix columns, Gram-Schmidt orthonormalised; continuous, unlike a quaternion),
   returned as a rotation matrix.
@@ -85,6 +92,7 @@ LOG_SIGMA_RANGE = (-7.0, 4.0)
 # An image's standard deviation (on 0..1 pixels) below this is no pattern at all (a flat frame is
 # flagged corrupt by the checks); the floor keeps its standardisation finite.
 IMAGE_STD_FLOOR = 0.01
+GATE_HIDDEN = 16  # fusion "gated": the gate's width (it reads 4 numbers)
 NO_LIMIT = 1e30  # novelty_limit before calibration: no frame is unfamiliar (finite, for ONNX)
 
 
@@ -272,7 +280,11 @@ class TipNet(nn.Module):
         self.gated = fusion == "gated"
         if self.gated:
             self.vision_head = nn.Sequential(nn.Linear(self.features, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
-            self.gate = nn.Sequential(nn.Linear(2 * hidden + 6, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, 3))
+            # The gate reads the disagreement alone (per axis and in all, in target standard
+            # deviations), not the frame's embedding: given the embedding too it learnt which
+            # training takes were in contact, and stayed shut on an unseen contact take whose
+            # camera-only estimate was 7x closer to the truth (docs/models.md).
+            self.gate = nn.Sequential(nn.Linear(4, GATE_HIDDEN), nn.ReLU(inplace=True), nn.Linear(GATE_HIDDEN, 3))
         # Statistics of the training split (set by train before the first step; saved with the weights).
         self.register_buffer("image_mean", torch.zeros(()))
         self.register_buffer("image_std", torch.ones(()))
@@ -391,6 +403,15 @@ class TipNet(nn.Module):
         """fusion "gated": the standardised position (N, 3) from each frame's image features alone; else None."""
         return self.vision_head(self.masked_features(z, used)) if self.gated else None
 
+    def mix(self, fused: torch.Tensor, vision: torch.Tensor, used: torch.Tensor | None = None):
+        """fusion "gated": standardised fused and camera-only positions (N, 3) -> the gated position
+        (N, 3) and the gate (N, 3), 0 where a frame is not ``used``."""
+        gap = (vision - fused).abs()
+        g = torch.sigmoid(self.gate(torch.cat([gap, gap.pow(2).sum(1, keepdim=True).sqrt()], dim=1)))
+        if used is not None:
+            g = g * used.reshape(-1, 1).to(g.dtype)
+        return fused + g * (vision - fused), g
+
     def usable(self, novelty: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """1 where a frame is valid and no further from the training frames than the limit."""
         return valid.reshape(-1).to(novelty.dtype) * (novelty <= self.novelty_limit).to(novelty.dtype)
@@ -413,13 +434,9 @@ class TipNet(nn.Module):
         out = self.head(torch.cat([e, h], dim=1))
         pos_std = out[:, :3]
         if vision is not None:
-            gap = (vision - pos_std).pow(2)
-            g = torch.sigmoid(self.gate(torch.cat([e, h, vision, gap], dim=1)))
-            if used is not None:
-                g = g * used.reshape(-1, 1).to(g.dtype)
             if experts is not None:
                 experts.append(torch.stack([pos_std, vision], dim=1))
-            pos_std = pos_std + g * (vision - pos_std)
+            pos_std = self.mix(pos_std, vision, used)[0]
         pos = pos_std * self.target_std + self.target_mean
         k = 3
         rot = None
