@@ -433,11 +433,6 @@ class TipNet(nn.Module):
         gets the (N, 2, 3) standardised fused and camera-only positions."""
         out = self.head(torch.cat([e, h], dim=1))
         pos_std = out[:, :3]
-        if vision is not None:
-            if experts is not None:
-                experts.append(torch.stack([pos_std, vision], dim=1))
-            pos_std = self.mix(pos_std, vision, used)[0]
-        pos = pos_std * self.target_std + self.target_mean
         k = 3
         rot = None
         if self.orientation:
@@ -445,7 +440,21 @@ class TipNet(nn.Module):
             k = 9
         lo, hi = LOG_SIGMA_RANGE
         log_sigma = out[:, k:k + 4].clamp(lo, hi)
-        return pos, rot, log_sigma[:, :3].exp() * self.sigma_scale, log_sigma[:, 3].exp() * self.sigma_rot_scale
+        sigma = log_sigma[:, :3].exp()
+        if vision is not None:
+            if experts is not None:
+                experts.append(torch.stack([pos_std, vision], dim=1))
+            fused = pos_std
+            pos_std = self.mix(fused, vision, used)[0]
+            # Where the two estimates disagree, the truth may lie anywhere near either: the gap
+            # joins the sigma, so a frame the camera and the servo's history tell apart is not
+            # reported as certain. Not learned: on the training takes the two agree (both fitted),
+            # and a learned share of the gap came out too small for takes never seen.
+            u = 1.0 if used is None else used.reshape(-1, 1).to(sigma.dtype)
+            gap = (vision - fused).detach().abs() * u  # the sigma must not pull the estimates together
+            sigma = (sigma.pow(2) + gap.pow(2)).sqrt()
+        pos = pos_std * self.target_std + self.target_mean
+        return pos, rot, sigma * self.sigma_scale, log_sigma[:, 3].exp() * self.sigma_rot_scale
 
     # ------------------------------------------------------------------------------ forward
 
