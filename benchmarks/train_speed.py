@@ -61,8 +61,12 @@ def tipnet_step(data: Path):
     net.train()
     ema = TS.weight_average(net)
 
+    def pick(length: int) -> tuple[int, int]:  # a random window of ``length`` frames inside one take
+        k = int(rng.integers(len(takes)))
+        return k, int(rng.integers(0, max(1, len(takes[k].t) - length + 1)))
+
     def step(i):
-        items = [(int(rng.integers(len(takes))), int(rng.integers(0, len(takes[0].t) - TS.WINDOW))) for _ in range(per_step)]
+        items = [pick(TS.WINDOW) for _ in range(per_step)]
         x, servo, valid, learn, xyz, rot = batcher.batch(items, TS.WINDOW)
         learn[:, :TS.BURN_IN] = False
         out = net(jitter(x), servo, valid)
@@ -77,7 +81,7 @@ def tipnet_step(data: Path):
     vision_opt = torch.optim.Adam(TS.vision_parameters(net, head), TS.VISION_PRETRAIN_LR)
 
     def vision_step(i):  # vision first: single frames through the image path and its head
-        items = [(int(rng.integers(len(takes))), int(rng.integers(0, len(takes[0].t)))) for _ in range(TS.VISION_PRETRAIN_BATCH)]
+        items = [pick(1) for _ in range(TS.VISION_PRETRAIN_BATCH)]
         TS.vision_step(net, head, vision_opt, batcher, items, jitter)
 
     # a window's burn-in frames are computed but not scored: count only the scored samples

@@ -448,11 +448,13 @@ class TipNet(nn.Module):
             pos_std = self.mix(fused, vision, used)[0]
             # Where the two estimates disagree, the truth may lie anywhere near either: the gap
             # joins the sigma, so a frame the camera and the servo's history tell apart is not
-            # reported as certain. Not learned: on the training takes the two agree (both fitted),
-            # and a learned share of the gap came out too small for takes never seen.
-            u = 1.0 if used is None else used.reshape(-1, 1).to(sigma.dtype)
-            gap = (vision - fused).detach().abs() * u  # the sigma must not pull the estimates together
-            sigma = (sigma.pow(2) + gap.pow(2)).sqrt()
+            # reported as certain. Outside training only: on the training takes the two agree
+            # (both fitted them), and in the training loss the gap term cost accuracy (112.5 and
+            # 147.7 mm² against 58.0 on the demo's split; docs/uncertainty.md). The calibration,
+            # in eval mode, fits the temperatures to the sigma with the gap.
+            if not self.training:
+                u = 1.0 if used is None else used.reshape(-1, 1).to(sigma.dtype)
+                sigma = (sigma.pow(2) + ((vision - fused).abs() * u).pow(2)).sqrt()
         pos = pos_std * self.target_std + self.target_mean
         return pos, rot, sigma * self.sigma_scale, log_sigma[:, 3].exp() * self.sigma_rot_scale
 
