@@ -24,21 +24,10 @@ MIN_FRAMES = 50  # fewer validation frames than this: the trained gate is kept
 @torch.no_grad()
 def take_experts(net, seq: S.SequenceData, tk: S.Take, device, *, chunk: int = 256):
     """(fused, camera) standardised positions (n, 2, 3) and ``used`` (n,) of one whole take, run as predict_take runs it."""
-    from .train_seq import servo_inputs
+    from .train_seq import take_outputs
 
-    net.eval()
-    servo = servo_inputs(tk, net.servo_history) if (net.use_servo and tk.servo is not None) else None
-    h = net.initial_state(1, device)
-    experts, used = [], []
-    for a in range(0, len(tk.t), chunk):
-        sl = slice(a, min(a + chunk, len(tk.t)))
-        x = torch.from_numpy(S.read_luma(seq, tk.luma_index[sl][None])).to(device).float().div_(255.0)
-        sv = None if servo is None else torch.from_numpy(servo[sl][None]).to(device)
-        out = net(x, sv, torch.from_numpy(tk.ok[sl][None]).to(device), h)
-        h = out.state
-        experts.append(out.experts[0])
-        used.append(out.used[0])
-    return torch.cat(experts), torch.cat(used)
+    outs = list(take_outputs(net, seq, tk, device, chunk=chunk))
+    return torch.cat([o.experts[0] for o in outs]), torch.cat([o.used[0] for o in outs])
 
 
 def fit_gate(net, seq: S.SequenceData, takes: list[S.Take], val_masks: list[np.ndarray], device, *,

@@ -460,19 +460,30 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
 
 
 @torch.no_grad()
-def predict_take(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *, chunk: int = 256):
-    """Every frame of one take, causally, the state carried from the first frame to the last."""
+def take_outputs(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *, chunk: int = 256,
+                 valid: np.ndarray | None = None, coast_limit: int | None = None):
+    """One whole take run causally in chunks of ``chunk`` frames, the state (and the count of
+    unused frames in a row) carried from the first frame to the last: yields each chunk's
+    TipNetOutput (batch of one), in order. ``valid`` (n,) bool: the frames to trust (default the
+    take's ``ok``); ``coast_limit`` as TipNet.forward takes it."""
     model.eval()
     servo = servo_inputs(tk, model.servo_history) if (model.use_servo and tk.servo is not None) else None
-    h = model.initial_state(1, device)
-    pos, rot = [], []
+    valid = tk.ok if valid is None else valid
+    h, run0 = model.initial_state(1, device), torch.zeros(1, device=device)
     for a in range(0, len(tk.t), chunk):
         sl = slice(a, min(a + chunk, len(tk.t)))
         x = torch.from_numpy(S.read_luma(seq, tk.luma_index[sl][None])).to(device).float().div_(255.0)
         sv = None if servo is None else torch.from_numpy(servo[sl][None]).to(device)
-        valid = torch.from_numpy(tk.ok[sl][None]).to(device)
-        out = model(x, sv, valid, h)
-        h = out.state
+        out = model(x, sv, torch.from_numpy(valid[sl][None]).to(device), h, coast_limit=coast_limit, run0=run0)
+        h, run0 = out.state, out.run
+        yield out
+
+
+@torch.no_grad()
+def predict_take(model, seq: S.SequenceData, tk: S.Take, device: torch.device, *, chunk: int = 256):
+    """Every frame of one take, causally, the state carried from the first frame to the last."""
+    pos, rot = [], []
+    for out in take_outputs(model, seq, tk, device, chunk=chunk):
         pos.append(out.pos[0].cpu().numpy())
         if out.rot is not None:
             rot.append(out.rot[0].cpu().numpy())

@@ -71,23 +71,13 @@ def run_take(model, seq: S.SequenceData, tk: S.Take, device, validity: Validity,
              dropped: np.ndarray | None = None, chunk: int = 256) -> TakeRun:
     """Every frame of one take, causally, as live. ``dropped`` (n,) bool marks extra frames as
     invalid (reason ``caller``), as calibration does to measure coasting."""
-    from .train_seq import servo_inputs
+    from .train_seq import take_outputs
 
-    model.eval()
     reason = take_reasons(seq, tk, validity)
     if dropped is not None:
         reason[(reason == "") & dropped] = "caller"
-    servo = servo_inputs(tk, model.servo_history) if (model.use_servo and tk.servo is not None) else None
-    h, run0 = model.initial_state(1, device), torch.zeros(1, device=device)
-    parts = []
-    for a in range(0, len(tk.t), chunk):
-        sl = slice(a, min(a + chunk, len(tk.t)))
-        x = torch.from_numpy(S.read_luma(seq, tk.luma_index[sl][None])).to(device).float().div_(255.0)
-        sv = None if servo is None else torch.from_numpy(servo[sl][None]).to(device)
-        valid = torch.from_numpy(reason[sl][None] == "").to(device)
-        out = model(x, sv, valid, h, coast_limit=validity.coasting.max_frames, run0=run0)
-        h, run0 = out.state, out.run
-        parts.append(out)
+    parts = list(take_outputs(model, seq, tk, device, chunk=chunk, valid=reason == "",
+                              coast_limit=validity.coasting.max_frames))
     cat = lambda get: np.concatenate([get(o)[0].cpu().numpy() for o in parts]).astype(np.float64)  # noqa: E731
     used = cat(lambda o: o.used) > 0.5
     reason[(reason == "") & ~used] = "unfamiliar"
