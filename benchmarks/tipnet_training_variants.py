@@ -102,6 +102,16 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "servo-drift-0.3-gated": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # lying angles teach the gate when to open?
     "gate-fit-val": ({}, {"FIT_GATE_ON_VAL": True}),  # the gate refitted on the validation takes after training
     "expert-weight-0.5": ({}, {"EXPERT_WEIGHT": 0.5}),
+    "gate-drill": ({}, {"GATE_DRILL_SHARE": 0.5}),  # the gate alone learns from angles that lie
+    "gate-drill-full": ({}, {"GATE_DRILL_SHARE": 1.0}),
+    "freeze-vision": ({}, {"FREEZE_VISION": True}),  # the windows train on vision first's fixed image features
+    "vision-lr-0.1": ({}, {"FREEZE_VISION": False, "VISION_LR_FACTOR": 0.1}),  # the image path trained on, slowly
+    "unfrozen": ({}, {"FREEZE_VISION": False}),  # the default before: the windows train the image path on
+    "freeze-vision-first-20": ({}, {"FREEZE_VISION": True, "VISION_PRETRAIN_EPOCHS": 20}),
+    "freeze-vision-lr-10": ({}, {"FREEZE_VISION": True, "GATE_LR_FACTOR": 10.0}),
+    "gate-lr-10": ({}, {"GATE_LR_FACTOR": 10.0}),  # the gate at 10x the rate: it can move
+    "gate-lr-10-drill": ({}, {"GATE_LR_FACTOR": 10.0, "GATE_DRILL_SHARE": 0.5}),
+    "gate-lr-30-drill": ({}, {"GATE_LR_FACTOR": 30.0, "GATE_DRILL_SHARE": 0.5}),
     "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
 }
 
@@ -113,6 +123,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0", help="comma-separated split and initialisation seeds")
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--patience", type=int, default=8, help="early stopping patience (train's default)")
+    ap.add_argument("--split", default="trajectory", choices=["trajectory", "time"],
+                    help="trajectory: takes drawn by the seed; time: the last takes are the test")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
     names = args.variants.split(",")
@@ -131,7 +143,7 @@ def main(argv=None) -> int:
                 setattr(TS, key, constants.get(key, value))
             run = out / f"{name}_seed{seed}"
             t0 = time.perf_counter()
-            train(args.data, run, split="trajectory", seed=seed, epochs=args.epochs, patience=args.patience,
+            train(args.data, run, split=args.split, seed=seed, epochs=args.epochs, patience=args.patience,
                   progress=False, **kwargs)
             r = evaluate_run(run, report=False)
             best = json.loads((run / "model.json").read_text())["training"]["best_epoch"]

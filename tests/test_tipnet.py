@@ -75,6 +75,30 @@ def test_the_gate_moves_the_estimate_to_the_camera_on_used_frames_only():
                                    rtol=1e-5, atol=1e-5)
 
 
+def test_a_gate_drill_reruns_the_fused_estimate_and_trains_the_gate_alone(monkeypatch):
+    """GATE_DRILL_SHARE: the fused estimate rerun from the window's own features and servo is the
+    one the forward gave; rerun from a lying servo trace, it is mixed with the camera-only estimate,
+    and that loss reaches the gate's weights and nothing else."""
+    import tipsense.train_seq as TS
+
+    net = _net(**POOLED_TRUNK, fusion="gated", servo_history=False)
+    rng = np.random.default_rng(3)
+    x = torch.from_numpy(rng.random((2, 12, 2, 30, 40), dtype=np.float32))
+    servo = torch.from_numpy(rng.uniform(0, 90, (2, 12)).astype(np.float32))
+    valid = torch.ones(2, 12, dtype=torch.bool)
+    valid[0, 3] = False
+    with torch.no_grad():
+        out = net(x, servo, valid)
+        torch.testing.assert_close(net.fused_estimate(out.features, servo, out.used), out.experts[:, :, 0])
+    net.train()
+    out = net(x, servo, valid)
+    monkeypatch.setattr(TS, "GATE_DRILL_SHARE", 1.0)
+    loss = TS.gate_drill_loss(net, out, servo, torch.randn(2, 12, 3), torch.ones(2, 12, dtype=torch.bool), rng)
+    loss.backward()
+    moved = {n.split(".")[0] for n, p in net.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert moved == {"gate"}
+
+
 def test_invalid_frame_leaves_the_state_alone_and_the_past_matters():
     net = _net()
     rng = np.random.default_rng(1)

@@ -58,6 +58,7 @@ def test_a_new_run_reads_the_servo_history_and_keeps_the_epoch_of_the_best_score
     assert meta["arch"]["servo_history"] is True and meta["config"]["stop_on"] == "score"
     assert {k: meta["arch"].get(k) for k in POOLED_TRUNK} == POOLED_TRUNK  # recorded, so the folder loads as trained
     assert meta["arch"]["fusion"] == "gated" and meta["config"]["vision_pretrain_epochs"] == VISION_PRETRAIN_EPOCHS > 0
+    assert meta["config"]["freeze_vision"] is True  # the windows train on vision first's image path
     assert meta["servo"]["history"] is True and len(meta["servo"]["std_deg"]) == SERVO_HISTORY_SIZE
     with (run / "metrics.csv").open() as f:
         rows = list(csv.DictReader(f))
@@ -106,6 +107,33 @@ def test_vision_first_fits_the_camera_only_estimate_before_the_windows(tiny_stud
     resumed = train(dataset, run, model="tipnet", split="frame", seed=0, device="cpu", progress=False, epochs=2,
                     resume=True)
     assert resumed["vision_pretrain_losses"] == []
+
+
+def test_after_vision_first_the_image_path_stays_fixed_and_the_gate_steps_faster(tiny_study, tmp_path_factory,
+                                                                                tmp_path, monkeypatch):
+    """FREEZE_VISION: the windows leave the trunk, its BatchNorm statistics and the camera-only
+    head as vision first fitted them, a resumed run too, while the fusion trains on; the gate is
+    stepped at GATE_LR_FACTOR times the rate, and a resumed run keeps that."""
+    import tipsense.train_seq as TS
+
+    monkeypatch.setattr(TS, "FREEZE_VISION", True)
+    monkeypatch.setattr(TS, "GATE_LR_FACTOR", 10.0)
+    dataset = prepared_dataset(tmp_path_factory, tiny_study)
+    run = tmp_path / "run"
+    kw = dict(model="tipnet", split="frame", seed=0, device="cpu", progress=False, patience=50)
+    train(dataset, run, epochs=1, **kw)
+    first = load_file(str(run / "checkpoint.safetensors"))
+    train(dataset, run, epochs=2, resume=True, **kw)
+    second = load_file(str(run / "checkpoint.safetensors"))
+    vision = [k for k in first if k.startswith(("model/trunk.", "model/keypoints.", "model/vision_head."))]
+    assert any("running_mean" in k for k in vision)
+    assert all(torch.equal(first[k], second[k]) for k in vision)
+    assert not torch.equal(first["model/head.0.weight"], second["model/head.0.weight"])
+    assert not torch.equal(first["model/gate.0.weight"], second["model/gate.0.weight"])
+    state = json.loads((run / "checkpoint.json").read_text())
+    rates = sorted(g["lr"] for g in state["param_groups"])
+    assert len(rates) == 2 and abs(rates[1] / rates[0] - 10.0) < 1e-6
+    assert state["config"]["freeze_vision"] is True
 
 
 def test_the_gate_refitted_on_validation_takes_fits_them_better(tiny_study, tmp_path_factory, tmp_path):

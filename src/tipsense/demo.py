@@ -30,6 +30,9 @@ class DemoConfig:
     size: tuple[int, int] = (480, 360)
     epochs: int = 20  # TipNet's maximum (early stopping on the validation split)
     simplecnn_epochs: int = 8  # the seed's network costs ~20x more per sample: fewer epochs keep the demo short
+    # The seed stops on the validation error; its network overfits the few training takes within a
+    # couple of epochs (best epoch 2 of 8 on the demo's study), and the epochs after it only cost time.
+    simplecnn_patience: int = 3
     conditions: tuple[str, ...] = ("free", "contact", "payload", "push")
     seed: int = 0
     device: str = "auto"
@@ -94,14 +97,14 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     timings["prepare"] = time.perf_counter() - t0
 
     t0 = _step(console, 3, total, f"training TipNet (both cameras, servo, recent past; {cfg.epochs} epochs max) "
-                                  f"and SimpleCNN (seed recipe, {cfg.simplecnn_epochs} epochs) on one trajectory split")
+                                  f"and SimpleCNN (seed recipe, up to {cfg.simplecnn_epochs} epochs) on one trajectory split")
     run, run_seed = out / "run", out / "run_simplecnn"
     train(dataset, run, model="tipnet", split="trajectory", epochs=cfg.epochs, patience=6, seed=cfg.seed,
           device=cfg.device)
     timings["train_tipnet"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     train(dataset, run_seed, model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
-          epochs=cfg.simplecnn_epochs, seed=cfg.seed, device=cfg.device)
+          epochs=cfg.simplecnn_epochs, patience=cfg.simplecnn_patience, seed=cfg.seed, device=cfg.device)
     timings["train_simplecnn"] = time.perf_counter() - t1
 
     t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")

@@ -100,13 +100,46 @@ AUX_VISION_WEIGHT = 0.0
 # fused network, the image path learns little: the servo angle's history fits the training takes
 # within a few epochs, early stopping ends the run there, and the camera never has to say where
 # the tip is. The same trunk and head trained frame by frame fit unseen takes far better
-# (benchmarks/image_path_probe.py). 0: off.
-VISION_PRETRAIN_EPOCHS = 10
+# (benchmarks/image_path_probe.py). 20, not 10, since FREEZE_VISION keeps what these epochs fit:
+# on the accuracy test's small free study (64x64 frames) frozen after 10 the test MSE was 53.1 mm²,
+# after 20 42.6, where the image path trained on by the windows gave 33.2. 0: off.
+VISION_PRETRAIN_EPOCHS = 20
 # fusion "gated": refit the gate on the validation takes after training (tipsense.gate_fit), where
 # the two estimates disagree as they will on takes never seen. Off: on three trained runs it moved
 # the test MSE from 113.5 to 107.6, 397.2 to 493.0 and 243.6 to 222.8 mm² (two validation takes
 # are too few to learn when to trust which; docs/models.md).
 FIT_GATE_ON_VAL = False
+# After vision first, the image path (trunk, spatial head, camera-only head) stays as vision first
+# left it: the windows train the servo's recent past, the fusion and the gate on fixed image
+# features, and no gradient runs back through the convolutions. Trained on by the windows, the
+# camera-only estimate drifted towards what the servo's history already knew. At one thread on
+# the demo's study (split seeds 0/1/2), its time split and the seed-1 study, with 20 epochs of
+# vision first, it gave 46.1 / 274.6 / 24.9 / 86.6 / 93.4 mm² against the unfrozen default's 58.0 /
+# 198.8 / 67.0 / 150.1 / 80.9 (10 epochs of vision first), with window epochs about half as long
+# (docs/models.md, "The image path frozen after vision first"). Trained on at 0.1x the rate
+# instead (VISION_LR_FACTOR): 63.3 / 248.0 / 27.3 / 86.6 / 76.4, and 58.3 on the accuracy test's study.
+FREEZE_VISION = True
+# fusion "gated", the image path not frozen: its learning rate in the windows over the rest's.
+VISION_LR_FACTOR = 1.0
+# fusion "gated": gate drills. On the training takes both estimates have fitted every take, so
+# they rarely disagree for a reason the gate could learn, and it settled near one half everywhere,
+# shut where contact made the servo lie. In this share of the windows the fused estimate is run
+# again from a servo trace that drifts away from the images by up to GATE_DRILL_MAX_DEG (without
+# gradients: the fused path still learns from true angles only) and the gate alone learns to mix
+# that with the camera-only estimate (gate_drill_loss), with GATE_DRILL_WEIGHT beside the loss.
+# Off: on the demo's split 0, before FREEZE_VISION, 83.1 mm² at 0.5 and 237.5 at 1 against 58.0,
+# and with the gate at 10x the rate 100.0 against 78.2 without drills.
+GATE_DRILL_SHARE = 0.0
+# fusion "gated": the gate's learning rate over the rest's. Adam moves each weight by about the
+# rate a step whatever its gradient, and a run is ~200 steps of 3e-3: at the common rate the gate
+# stays near its start (0.46-0.64 for gaps of 0 to 4 target standard deviations, in every run).
+# Off: at 10x, with the image path frozen, it learns to open almost fully (0.9-1.0) because on
+# the training takes the camera-only estimate, fitted frame by frame, is the better one; on takes
+# never seen that holds under contact and not under payloads: 35.9 / 262.2 / 22.5 / 95.0 / 118.8
+# mm² on the five runs of FREEZE_VISION (docs/models.md).
+GATE_LR_FACTOR = 1.0
+GATE_DRILL_MAX_DEG = 45.0
+GATE_DRILL_WEIGHT = 1.0
 VISION_PRETRAIN_BATCH = 32
 VISION_PRETRAIN_LR = 1e-3  # the seed's and the probe's rate for batches of single frames
 # fusion "gated" (TipNet's option): the weight of each expert's own standardised position MSE
@@ -294,25 +327,51 @@ def _loss(out, xyz, rot_t, learn, tstd, tmean=None):
     return loss, (err_pos * w.unsqueeze(-1)).sum((0, 1)).detach(), n.detach()
 
 
-def servo_drift(servo: torch.Tensor, rng: np.random.Generator, *, start: int, fps: float = 30.0) -> torch.Tensor:
-    """``servo`` (B, T) angles or (B, T, F) history features with, in SERVO_DRIFT_SHARE of the
-    windows, an excess that ramps from zero at a random frame (from ``start`` on) to up to
-    SERVO_DRIFT_MAX_DEG either way at the window's end, as an angle does that runs on while an
-    obstacle holds the finger: the images and labels stay, the angle lies. The history features
-    take the excess through their own filters (exact for all but the play operators, which are not
-    linear)."""
+def servo_drift(servo: torch.Tensor, rng: np.random.Generator, *, start: int, fps: float = 30.0,
+                share: float | None = None, max_deg: float | None = None) -> torch.Tensor:
+    """``servo`` (B, T) angles or (B, T, F) history features with, in ``share`` of the windows
+    (default SERVO_DRIFT_SHARE), an excess that ramps from zero at a random frame (from ``start``
+    on) to up to ``max_deg`` (default SERVO_DRIFT_MAX_DEG) either way at the window's end, as an
+    angle does that runs on while an obstacle holds the finger: the images and labels stay, the
+    angle lies. The history features take the excess through their own filters (exact for all but
+    the play operators, which are not linear)."""
     from .servo_history import servo_history_features
 
+    share = SERVO_DRIFT_SHARE if share is None else share
+    max_deg = SERVO_DRIFT_MAX_DEG if max_deg is None else max_deg
     b, t = servo.shape[:2]
     out = servo.clone()
-    for i in np.flatnonzero(rng.random(b) < SERVO_DRIFT_SHARE):
+    for i in np.flatnonzero(rng.random(b) < share):
         a = int(rng.integers(start, max(start + 1, t - 1)))
         excess = np.zeros(t)
-        excess[a:] = np.linspace(0.0, rng.uniform(-SERVO_DRIFT_MAX_DEG, SERVO_DRIFT_MAX_DEG), t - a)
+        excess[a:] = np.linspace(0.0, rng.uniform(-max_deg, max_deg), t - a)
         if servo.dim() == 3:
             excess = servo_history_features(np.arange(t) / fps, excess)
         out[i] += torch.from_numpy(excess.astype(np.float32)).to(servo.device)
     return out
+
+
+def gate_drill_loss(model, out, servo: torch.Tensor, xyz: torch.Tensor, learn: torch.Tensor,
+                    rng: np.random.Generator) -> torch.Tensor | None:
+    """GATE_DRILL_SHARE: in that share of the windows the fused estimate is run again, without
+    gradients, from a servo trace that drifts away from the images (servo_drift, every picked
+    window, up to GATE_DRILL_MAX_DEG), and mixed with the window's own camera-only estimate
+    (detached); the standardised position MSE of that mix over the frames in ``learn`` trains the
+    gate alone. None when no window is picked."""
+    pick = np.flatnonzero(rng.random(servo.shape[0]) < GATE_DRILL_SHARE)
+    if len(pick) == 0:
+        return None
+    idx = torch.from_numpy(pick).to(servo.device)
+    lying = servo_drift(servo[idx], rng, start=BURN_IN, share=1.0, max_deg=GATE_DRILL_MAX_DEG)
+    used = out.used[idx]
+    with torch.no_grad():
+        fused = model.fused_estimate(out.features[idx], lying, used)  # (b, T, 3) standardised
+    vision = out.experts[idx, :, 1].detach()
+    mixed, _ = model.mix(fused.reshape(-1, 3), vision.reshape(-1, 3), used.reshape(-1))
+    target = ((xyz[idx] - model.target_mean) / model.target_std).reshape(-1, 3)
+    w = learn[idx].reshape(-1).float()
+    err = (mixed - target).pow(2).sum(-1)
+    return (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
 
 
 def drop_runs(valid: torch.Tensor, rng: np.random.Generator, *, start: int, longest: int) -> torch.Tensor:
@@ -376,6 +435,22 @@ def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, 
     return losses
 
 
+def freeze_vision(model) -> None:
+    """FREEZE_VISION: the image path's weights fixed from here on (see train_mode)."""
+    for p in vision_parameters(model, vision_head_for(model)):
+        p.requires_grad_(False)
+    model.vision_frozen = True
+
+
+def train_mode(model) -> None:
+    """``model.train()``, except that a frozen image path (freeze_vision) keeps its BatchNorm
+    statistics."""
+    model.train()
+    if getattr(model, "vision_frozen", False):
+        for m in (model.trunk, model.keypoints):
+            m.eval()
+
+
 def vision_parameters(model, head: nn.Module) -> list:
     """What vision first trains: the trunk, the spatial head and the camera-only head."""
     return [p for m in (model.trunk, model.keypoints, head) for p in m.parameters()]
@@ -403,7 +478,7 @@ def vision_step(model, head: nn.Module, optimizer, batcher: Batcher, chunk: list
 
 def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoch: int, seed: int, jitter,
                     servo_noise: bool = True, progress=None, task=None, ema=None, probe=None) -> dict[str, float]:
-    model.train()
+    train_mode(model)
     rng = np.random.default_rng([seed, epoch])
     items = [w for _ in range(EPOCH_PASSES) for w in S.windows(batcher.takes, batcher.masks, WINDOW, BURN_IN, rng=rng)]
     chunks = [items[i:i + batch_size] for i in range(0, len(items), batch_size)]
@@ -443,6 +518,10 @@ def train_one_epoch(model, batcher: Batcher, optimizer, *, batch_size: int, epoc
         valid = drop_runs(valid, rng, start=BURN_IN, longest=COAST_FRAMES)
         out = model(x, servo if model.use_servo else None, valid)
         loss, sse_b, n_b = _loss(out, xyz, rot_t, learn, tstd, model.target_mean)
+        if model.gated and model.use_servo and servo is not None and GATE_DRILL_SHARE > 0:
+            drill = gate_drill_loss(model, out, servo, xyz, learn, rng)
+            if drill is not None:
+                loss = loss + GATE_DRILL_WEIGHT * drill
         if probe is not None:
             loss = loss + AUX_VISION_WEIGHT * _probe_loss(probe, out, xyz, learn, model)
         optimizer.zero_grad(set_to_none=True)
@@ -543,6 +622,22 @@ def arch_options(config: dict[str, Any]) -> dict[str, Any]:
             "orientation": bool(config["orientation"]), **extra}
 
 
+def parameter_groups(net, params: list, *, gate_factor: float = 1.0, vision_factor: float = 1.0) -> list[dict]:
+    """The optimizer's parameter groups: fusion "gated"'s gate at ``gate_factor`` times the rate and
+    the image path (vision_parameters) at ``vision_factor`` times (a group's ``lr_factor``), each
+    apart only where its factor is not 1; everything else at the rate."""
+    gated = getattr(net, "gated", False)
+    parts = {"gate": ({id(p) for p in net.gate.parameters()} if gated and gate_factor != 1.0 else set(), gate_factor),
+             "vision": ({id(p) for p in vision_parameters(net, vision_head_for(net))} if gated and vision_factor != 1.0
+                        else set(), vision_factor)}
+    apart = set().union(*(ids for ids, _ in parts.values()))
+    groups = [{"params": [p for p in params if id(p) not in apart]}]
+    for ids, factor in parts.values():
+        if ids:
+            groups.append({"params": [p for p in params if id(p) in ids], "lr_factor": factor})
+    return groups
+
+
 def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume: bool, device: torch.device,
         progress: bool, world: int) -> dict[str, Any]:
     """Train a sequence model into ``work`` (the run folder being written); returns the summary."""
@@ -595,8 +690,13 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if probe is not None and resume and "probe" in saved_parts:
         probe.load_state_dict(saved_parts["probe"])
     params = list(net.parameters()) + ([] if probe is None else list(probe.parameters()))
-    optimizer = (torch.optim.AdamW(params, lr=config["lr"], weight_decay=WEIGHT_DECAY) if WEIGHT_DECAY > 0
-                 else torch.optim.Adam(params, lr=config["lr"]))
+    if not resume:  # a run resumed keeps its own (a run from before these has neither: 1)
+        config.setdefault("gate_lr_factor", GATE_LR_FACTOR)
+        config.setdefault("vision_lr_factor", VISION_LR_FACTOR)
+    groups = parameter_groups(net, params, gate_factor=config.get("gate_lr_factor", 1.0),
+                              vision_factor=config.get("vision_lr_factor", 1.0))
+    optimizer = (torch.optim.AdamW(groups, lr=config["lr"], weight_decay=WEIGHT_DECAY) if WEIGHT_DECAY > 0
+                 else torch.optim.Adam(groups, lr=config["lr"]))
     if resume:
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
@@ -610,6 +710,10 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             task = bar.add_task("  frames (vision first)", total=None)
             pretrain_losses = pretrain_vision(net, batcher, epochs=int(config["vision_pretrain_epochs"]),
                                               seed=config["seed"], jitter=jitter, lr=VISION_PRETRAIN_LR, progress=bar, task=task)
+    if not resume:
+        config.setdefault("freeze_vision", bool(FREEZE_VISION and config["vision_pretrain_epochs"] > 0))
+    if config.get("freeze_vision"):
+        freeze_vision(net)
     ema = weight_average(net)
     if ema is not None and resume and "ema" in saved_parts:
         ema.load_state_dict(saved_parts["ema"])  # a checkpoint without the average starts one from its weights
@@ -649,7 +753,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             t0 = time.perf_counter()
             # cosine decay over the planned epochs, set from the epoch number so --resume continues it
             for g in optimizer.param_groups:
-                g["lr"] = config["lr"] * 0.5 * (1 + np.cos(np.pi * epoch / config["epochs"]))
+                g["lr"] = config["lr"] * g.get("lr_factor", 1.0) * 0.5 * (1 + np.cos(np.pi * epoch / config["epochs"]))
             tr = train_one_epoch(net, batcher, optimizer, batch_size=config["batch_size"], epoch=epoch,
                                  seed=config["seed"], jitter=jitter, progress=bar, task=batch_task, ema=ema,
                                  probe=probe)

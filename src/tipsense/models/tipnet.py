@@ -403,6 +403,20 @@ class TipNet(nn.Module):
         """fusion "gated": the standardised position (N, 3) from each frame's image features alone; else None."""
         return self.vision_head(self.masked_features(z, used)) if self.gated else None
 
+    def fused_estimate(self, feats: torch.Tensor, servo_deg: torch.Tensor | None, used: torch.Tensor) -> torch.Tensor:
+        """Image features (B, T, features) of windows already run, another servo input (B, T) or
+        (B, T, SERVO_HISTORY_SIZE) and the frames ``used`` (B, T) -> the fused estimate's
+        standardised positions (B, T, 3), run causally from a zero state (training's gate drills)."""
+        b, t = feats.shape[:2]
+        e_all = self.embed_frames(feats.reshape(b * t, -1), None if servo_deg is None else servo_deg.reshape(b * t, -1),
+                                  used.reshape(-1)).reshape(b, t, -1)
+        h = self.initial_state(b, feats.device)
+        pos = []
+        for k in range(t):
+            h = self.update(e_all[:, k], h, used[:, k])
+            pos.append(self.head(torch.cat([e_all[:, k], h], dim=1))[:, :3])
+        return torch.stack(pos, 1)
+
     def mix(self, fused: torch.Tensor, vision: torch.Tensor, used: torch.Tensor | None = None):
         """fusion "gated": standardised fused and camera-only positions (N, 3) -> the gated position
         (N, 3) and the gate (N, 3), 0 where a frame is not ``used``."""
