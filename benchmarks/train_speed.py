@@ -14,6 +14,7 @@ ratio of training samples/s (the issue's target: at least 5x).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -53,13 +54,18 @@ def tipnet_step(data: Path):
     torch.manual_seed(0)
     net = build_model("tipnet", input_size=seq.luma_size, servo=seq.has_servo, **TS.NEW_RUN_ARCH)  # as train builds it
     net.set_statistics(**TS.statistics(seq, takes, masks, net.servo_history))
-    opt = torch.optim.Adam(net.parameters(), 2e-3)
+    # the windows train a copy, its image path frozen as after vision first (FREEZE_VISION)
+    win = copy.deepcopy(net)
+    if TS.FREEZE_VISION:
+        TS.freeze_vision(win)
+    opt = torch.optim.Adam([p for p in win.parameters() if p.requires_grad], 2e-3)
     batcher = TS.Batcher(seq, takes, masks, torch.device("cpu"), net.servo_history)
     rng = np.random.default_rng(0)
     jitter = TS.make_jitter(0.2, rng)
     per_step = 8  # windows, train's default batch
+    TS.train_mode(win)
     net.train()
-    ema = TS.weight_average(net)
+    ema = TS.weight_average(win)
 
     def pick(length: int) -> tuple[int, int]:  # a random window of ``length`` frames inside one take
         k = int(rng.integers(len(takes)))
@@ -69,13 +75,13 @@ def tipnet_step(data: Path):
         items = [pick(TS.WINDOW) for _ in range(per_step)]
         x, servo, valid, learn, xyz, rot = batcher.batch(items, TS.WINDOW)
         learn[:, :TS.BURN_IN] = False
-        out = net(jitter(x), servo, valid)
-        loss, _, _ = TS._loss(out, xyz, rot, learn, net.target_std, net.target_mean)
+        out = win(jitter(x), servo, valid)
+        loss, _, _ = TS._loss(out, xyz, rot, learn, win.target_std, win.target_mean)
         opt.zero_grad()
         loss.backward()
         opt.step()
         if ema is not None:  # training keeps the average of the weights after every step
-            ema.update_parameters(net)
+            ema.update_parameters(win)
 
     head = TS.vision_head_for(net)
     vision_opt = torch.optim.Adam(TS.vision_parameters(net, head), TS.VISION_PRETRAIN_LR)

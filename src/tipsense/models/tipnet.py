@@ -30,7 +30,8 @@ texture it has. So TipNet
   follows it; the camera-only one does not. Trained with the image path fitted frame by frame first
   (``train_seq.VISION_PRETRAIN_EPOCHS``) and both estimates supervised, the gate settles near one
   half: the output is about the mean of the two, whose errors partly cancel (docs/models.md,
-  "A camera-only estimate beside the fused one");
+  "A camera-only estimate beside the fused one"); with the image path kept as vision first fitted
+  it (``train_seq.FREEZE_VISION``, a new run's default) it leans to the camera, 0.65-0.9;
 - predicts the tip position (mm, de-standardised inside the network) and its orientation as a 6D
   rotation (two matrix columns, Gram-Schmidt orthonormalised; continuous, unlike a quaternion),
   returned as a rotation matrix.
