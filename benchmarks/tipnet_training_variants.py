@@ -102,16 +102,16 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "servo-drift-0.3-gated": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # lying angles teach the gate when to open?
     "gate-fit-val": ({}, {"FIT_GATE_ON_VAL": True}),  # the gate refitted on the validation takes after training
     "expert-weight-0.5": ({}, {"EXPERT_WEIGHT": 0.5}),
-    "gate-drill": ({}, {"GATE_DRILL_SHARE": 0.5}),  # the gate alone learns from angles that lie
-    "gate-drill-full": ({}, {"GATE_DRILL_SHARE": 1.0}),
-    "freeze-vision": ({}, {"FREEZE_VISION": True}),  # the windows train on vision first's fixed image features
-    "vision-lr-0.1": ({}, {"FREEZE_VISION": False, "VISION_LR_FACTOR": 0.1}),  # the image path trained on, slowly
-    "unfrozen": ({}, {"FREEZE_VISION": False}),  # the default before: the windows train the image path on
-    "freeze-vision-first-20": ({}, {"FREEZE_VISION": True, "VISION_PRETRAIN_EPOCHS": 20}),
-    "freeze-vision-lr-10": ({}, {"FREEZE_VISION": True, "GATE_LR_FACTOR": 10.0}),
-    "gate-lr-10": ({}, {"GATE_LR_FACTOR": 10.0}),  # the gate at 10x the rate: it can move
-    "gate-lr-10-drill": ({}, {"GATE_LR_FACTOR": 10.0, "GATE_DRILL_SHARE": 0.5}),
-    "gate-lr-30-drill": ({}, {"GATE_LR_FACTOR": 30.0, "GATE_DRILL_SHARE": 0.5}),
+    # measured on the default before FREEZE_VISION: the image path trained on, 10 epochs of vision first
+    "unfrozen": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10}),  # the default before
+    "gate-drill": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_DRILL_SHARE": 0.5}),  # the gate alone learns from angles that lie
+    "gate-drill-full": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_DRILL_SHARE": 1.0}),
+    "gate-lr-10": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_LR_FACTOR": 10.0}),  # the gate can move
+    "gate-lr-10-drill": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_LR_FACTOR": 10.0,
+                              "GATE_DRILL_SHARE": 0.5}),
+    "vision-lr-0.1": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "VISION_LR_FACTOR": 0.1}),  # trained on, slowly
+    "freeze-vision": ({}, {"FREEZE_VISION": True, "VISION_PRETRAIN_EPOCHS": 10}),  # the windows on vision first's fixed features
+    "freeze-vision-lr-10": ({}, {"FREEZE_VISION": True, "VISION_PRETRAIN_EPOCHS": 10, "GATE_LR_FACTOR": 10.0}),
     "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
 }
 

@@ -111,8 +111,9 @@ VISION_PRETRAIN_EPOCHS = 20
 FIT_GATE_ON_VAL = False
 # After vision first, the image path (trunk, spatial head, camera-only head) stays as vision first
 # left it: the windows train the servo's recent past, the fusion and the gate on fixed image
-# features, and no gradient runs back through the convolutions. Trained on by the windows, the
-# camera-only estimate drifted towards what the servo's history already knew. At one thread on
+# features, and no gradient runs back through the convolutions. Both estimates keep more of what
+# the camera says: on the demo's contact take the camera-only one gave 58.2 mm² frozen against
+# 82.5 trained on, the fused one 146.0 against 247.8 (benchmarks/gate_experts.py). At one thread on
 # the demo's study (split seeds 0/1/2), its time split and the seed-1 study, with 20 epochs of
 # vision first, it gave 46.1 / 274.6 / 24.9 / 86.6 / 93.4 mm² against the unfrozen default's 58.0 /
 # 198.8 / 67.0 / 150.1 / 80.9 (10 epochs of vision first), with window epochs about half as long
@@ -121,6 +122,15 @@ FIT_GATE_ON_VAL = False
 FREEZE_VISION = True
 # fusion "gated", the image path not frozen: its learning rate in the windows over the rest's.
 VISION_LR_FACTOR = 1.0
+# fusion "gated": the gate's learning rate over the rest's. Adam moves each weight by about the
+# rate a step whatever its gradient, and a run is ~200 steps of 3e-3: at the common rate the gate
+# stays near its start (0.46-0.64 for gaps of 0 to 4 target standard deviations, in both runs
+# read out).
+# Off: at 10x, with the image path frozen, it learns to open almost fully (0.84-1.0) because on
+# the training takes the camera-only estimate, fitted frame by frame, is the better one; on takes
+# never seen that holds under contact and not under payloads: 35.9 / 262.2 / 22.5 / 95.0 / 118.8
+# mm² on the five runs of FREEZE_VISION (docs/models.md).
+GATE_LR_FACTOR = 1.0
 # fusion "gated": gate drills. On the training takes both estimates have fitted every take, so
 # they rarely disagree for a reason the gate could learn, and it settled near one half everywhere,
 # shut where contact made the servo lie. In this share of the windows the fused estimate is run
@@ -130,14 +140,6 @@ VISION_LR_FACTOR = 1.0
 # Off: on the demo's split 0, before FREEZE_VISION, 83.1 mm² at 0.5 and 237.5 at 1 against 58.0,
 # and with the gate at 10x the rate 100.0 against 78.2 without drills.
 GATE_DRILL_SHARE = 0.0
-# fusion "gated": the gate's learning rate over the rest's. Adam moves each weight by about the
-# rate a step whatever its gradient, and a run is ~200 steps of 3e-3: at the common rate the gate
-# stays near its start (0.46-0.64 for gaps of 0 to 4 target standard deviations, in every run).
-# Off: at 10x, with the image path frozen, it learns to open almost fully (0.9-1.0) because on
-# the training takes the camera-only estimate, fitted frame by frame, is the better one; on takes
-# never seen that holds under contact and not under payloads: 35.9 / 262.2 / 22.5 / 95.0 / 118.8
-# mm² on the five runs of FREEZE_VISION (docs/models.md).
-GATE_LR_FACTOR = 1.0
 GATE_DRILL_MAX_DEG = 45.0
 GATE_DRILL_WEIGHT = 1.0
 VISION_PRETRAIN_BATCH = 32
