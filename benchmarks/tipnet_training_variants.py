@@ -32,6 +32,8 @@ from tipsense.train import train
 # figures in docs/models.md measured before a default changed say which default they varied.
 SOFTARGMAX_TRUNK = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "max_pools": None, "spatial": "softargmax"}
 POOLED_CONV5 = {"stem": "conv", "widths": [8, 16, 32], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
+# The default before FREEZE_VISION: 10 epochs of vision first, then the windows train the image path on.
+UNFROZEN = {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10}
 
 # name -> (train() keyword arguments, tipsense.train_seq constants)
 VARIANTS: dict[str, tuple[dict, dict]] = {
@@ -102,16 +104,14 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "servo-drift-0.3-gated": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # lying angles teach the gate when to open?
     "gate-fit-val": ({}, {"FIT_GATE_ON_VAL": True}),  # the gate refitted on the validation takes after training
     "expert-weight-0.5": ({}, {"EXPERT_WEIGHT": 0.5}),
-    # measured on the default before FREEZE_VISION: the image path trained on, 10 epochs of vision first
-    "unfrozen": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10}),  # the default before
-    "gate-drill": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_DRILL_SHARE": 0.5}),  # the gate alone learns from angles that lie
-    "gate-drill-full": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_DRILL_SHARE": 1.0}),
-    "gate-lr-10": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_LR_FACTOR": 10.0}),  # the gate can move
-    "gate-lr-10-drill": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "GATE_LR_FACTOR": 10.0,
-                              "GATE_DRILL_SHARE": 0.5}),
-    "vision-lr-0.1": ({}, {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10, "VISION_LR_FACTOR": 0.1}),  # trained on, slowly
-    "freeze-vision": ({}, {"FREEZE_VISION": True, "VISION_PRETRAIN_EPOCHS": 10}),  # the windows on vision first's fixed features
-    "freeze-vision-lr-10": ({}, {"FREEZE_VISION": True, "VISION_PRETRAIN_EPOCHS": 10, "GATE_LR_FACTOR": 10.0}),
+    "unfrozen": ({}, UNFROZEN),  # the default before FREEZE_VISION; the gate variants below ran on it
+    "gate-drill": ({}, {**UNFROZEN, "GATE_DRILL_SHARE": 0.5}),  # the gate alone learns from angles that lie
+    "gate-drill-full": ({}, {**UNFROZEN, "GATE_DRILL_SHARE": 1.0}),
+    "gate-lr-10": ({}, {**UNFROZEN, "GATE_LR_FACTOR": 10.0}),  # the gate at 10x the rate: it can move
+    "gate-lr-10-drill": ({}, {**UNFROZEN, "GATE_LR_FACTOR": 10.0, "GATE_DRILL_SHARE": 0.5}),
+    "vision-lr-0.1": ({}, {**UNFROZEN, "VISION_LR_FACTOR": 0.1}),  # the image path trained on, slowly
+    "freeze-vision": ({}, {**UNFROZEN, "FREEZE_VISION": True}),  # frozen after 10 epochs of vision first
+    "freeze-vision-lr-10": ({}, {**UNFROZEN, "FREEZE_VISION": True, "GATE_LR_FACTOR": 10.0}),
     "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
 }
 

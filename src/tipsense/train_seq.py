@@ -438,8 +438,9 @@ def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, 
 
 
 def freeze_vision(model) -> None:
-    """FREEZE_VISION: the image path's weights fixed from here on (see train_mode)."""
-    for p in vision_parameters(model, vision_head_for(model)):
+    """FREEZE_VISION: the image path's weights fixed from here on (see train_mode); a model
+    without fusion "gated" has no camera-only head to keep (vision first's probe is thrown away)."""
+    for p in vision_parameters(model, model.vision_head if model.gated else nn.Sequential()):
         p.requires_grad_(False)
     model.vision_frozen = True
 
@@ -626,18 +627,17 @@ def arch_options(config: dict[str, Any]) -> dict[str, Any]:
 
 def parameter_groups(net, params: list, *, gate_factor: float = 1.0, vision_factor: float = 1.0) -> list[dict]:
     """The optimizer's parameter groups: fusion "gated"'s gate at ``gate_factor`` times the rate and
-    the image path (vision_parameters) at ``vision_factor`` times (a group's ``lr_factor``), each
+    its image path (vision_parameters) at ``vision_factor`` times (a group's ``lr_factor``), each
     apart only where its factor is not 1; everything else at the rate."""
-    gated = getattr(net, "gated", False)
-    parts = {"gate": ({id(p) for p in net.gate.parameters()} if gated and gate_factor != 1.0 else set(), gate_factor),
-             "vision": ({id(p) for p in vision_parameters(net, vision_head_for(net))} if gated and vision_factor != 1.0
-                        else set(), vision_factor)}
-    apart = set().union(*(ids for ids, _ in parts.values()))
-    groups = [{"params": [p for p in params if id(p) not in apart]}]
-    for ids, factor in parts.values():
-        if ids:
-            groups.append({"params": [p for p in params if id(p) in ids], "lr_factor": factor})
-    return groups
+    apart = []
+    if getattr(net, "gated", False):
+        if gate_factor != 1.0:
+            apart.append((list(net.gate.parameters()), gate_factor))
+        if vision_factor != 1.0:
+            apart.append((vision_parameters(net, net.vision_head), vision_factor))
+    ids = {id(p) for part, _ in apart for p in part}
+    return [{"params": [p for p in params if id(p) not in ids]},
+            *({"params": part, "lr_factor": factor} for part, factor in apart)]
 
 
 def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume: bool, device: torch.device,
@@ -676,9 +676,13 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if counts["train"] == 0 or counts["val"] == 0:
         raise InputError(seq.path, f"the {config['split']} split left no training or validation frames")
 
-    if not resume:
+    if not resume:  # a new run's settings; a resumed run keeps its own (one from before a setting lacks it)
         config["arch"] = {**NEW_RUN_ARCH, **config.get("arch", {})}
         config.setdefault("stop_on", STOP_ON)
+        config.setdefault("vision_pretrain_epochs", VISION_PRETRAIN_EPOCHS)
+        config.setdefault("freeze_vision", bool(FREEZE_VISION and config["vision_pretrain_epochs"] > 0))
+        config.setdefault("gate_lr_factor", GATE_LR_FACTOR)
+        config.setdefault("vision_lr_factor", VISION_LR_FACTOR)
     torch.manual_seed(config["seed"])
     arch = arch_options(config)
     net = build_model(config["model"], outputs=3, input_size=seq.luma_size, **arch)
@@ -692,9 +696,6 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
     if probe is not None and resume and "probe" in saved_parts:
         probe.load_state_dict(saved_parts["probe"])
     params = list(net.parameters()) + ([] if probe is None else list(probe.parameters()))
-    if not resume:  # a run resumed keeps its own (a run from before these has neither: 1)
-        config.setdefault("gate_lr_factor", GATE_LR_FACTOR)
-        config.setdefault("vision_lr_factor", VISION_LR_FACTOR)
     groups = parameter_groups(net, params, gate_factor=config.get("gate_lr_factor", 1.0),
                               vision_factor=config.get("vision_lr_factor", 1.0))
     optimizer = (torch.optim.AdamW(groups, lr=config["lr"], weight_decay=WEIGHT_DECAY) if WEIGHT_DECAY > 0
@@ -703,8 +704,6 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         optimizer.load_state_dict(opt_state)
     jitter = make_jitter(config["jitter"], np.random.default_rng([config["seed"], 7, state["epoch"]]))
     batcher = Batcher(seq, takes, masks["train"], device, net.servo_history)
-    if not resume:
-        config.setdefault("vision_pretrain_epochs", VISION_PRETRAIN_EPOCHS)
     pretrain_losses = []
     if not resume and config["vision_pretrain_epochs"] > 0:
         with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
@@ -712,8 +711,6 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
             task = bar.add_task("  frames (vision first)", total=None)
             pretrain_losses = pretrain_vision(net, batcher, epochs=int(config["vision_pretrain_epochs"]),
                                               seed=config["seed"], jitter=jitter, lr=VISION_PRETRAIN_LR, progress=bar, task=task)
-    if not resume:
-        config.setdefault("freeze_vision", bool(FREEZE_VISION and config["vision_pretrain_epochs"] > 0))
     if config.get("freeze_vision"):
         freeze_vision(net)
     ema = weight_average(net)
