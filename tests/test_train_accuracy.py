@@ -26,7 +26,9 @@ from tipsense.sim.trajectories import sync_sweep_s
 
 SIZE = (64, 64)
 # Each take opens with the recording guide's sync sweeps; the same 10 s of its own programme follow.
-TRAJECTORIES, SECONDS, EPOCHS = 12, 10.0 + sync_sweep_s(), 12
+# 8 epochs: both trajectory splits keep epoch 7 (of 12, when it ran 12; the seed's recipe has no
+# learning-rate schedule, so the first 8 epochs are the same whatever the count).
+TRAJECTORIES, SECONDS, EPOCHS = 12, 10.0 + sync_sweep_s(), 8
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +38,7 @@ def study_dataset(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("accuracy")
     simulate_study(root / "study", trajectories=TRAJECTORIES, seconds=SECONDS, marker=True, seed=0,
-                   size=(160, 120), progress=False)
+                   size=(160, 120), progress=False, workers=None)
     prepare_dataset([root / "study"], root / "ds", size=SIZE, progress=False)
     return root / "ds"
 
