@@ -68,6 +68,7 @@ def _step(console: Console, n: int, total: int, text: str) -> float:
 
 
 def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
+    from .background import torch_threads
     from .baselines import evaluate_baseline
     from .bench import run_bench
     from .evaluate import predict_dataset
@@ -99,25 +100,31 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     t0 = _step(console, 3, total, f"training TipNet (both cameras, servo, recent past; {cfg.epochs} epochs max) "
                                   f"and SimpleCNN (seed recipe, up to {cfg.simplecnn_epochs} epochs) on one trajectory split")
     run, run_seed = out / "run", out / "run_simplecnn"
-    train(dataset, run, model="tipnet", split="trajectory", epochs=cfg.epochs, patience=6, seed=cfg.seed,
-          device=cfg.device)
-    timings["train_tipnet"] = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    train(dataset, run_seed, model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
-          epochs=cfg.simplecnn_epochs, patience=cfg.simplecnn_patience, seed=cfg.seed, device=cfg.device)
-    timings["train_simplecnn"] = time.perf_counter() - t1
-
-    t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")
     predictions, metrics = {}, {}
-    for name, folder in (("TipNet", run), ("SimpleCNN", run_seed)):
+
+    def evaluate(name: str, folder: Path) -> None:
         predictions[name] = predict_dataset(folder, dataset)
         metrics[name] = prediction_metrics(predictions[name], split="test")
         write_report(folder, predictions[name], metrics[name], read_model_meta(folder))
-    split = json.loads((run / "split.json").read_text())
-    # The baselines are fitted and judged on exactly the networks' split.
-    baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed)
-                 for name in ("mean", "servo", "servo-history", "werner")}
-    timings["evaluate"] = time.perf_counter() - t0
+
+    with SimpleCNNTraining(dataset, run_seed, cfg, console) as simplecnn:
+        with torch_threads(simplecnn.threads_here):
+            train(dataset, run, model="tipnet", split="trajectory", epochs=cfg.epochs, patience=6, seed=cfg.seed,
+                  device=cfg.device)
+            timings["train_tipnet"] = time.perf_counter() - t0
+
+            # TipNet and the baselines are judged while SimpleCNN may still be training beside.
+            t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")
+            evaluate("TipNet", run)
+            split = json.loads((run / "split.json").read_text())
+            # The baselines are fitted and judged on exactly the networks' split.
+            baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed)
+                         for name in ("mean", "servo", "servo-history", "werner")}
+        waited = time.perf_counter()
+        timings["train_simplecnn"] = simplecnn.wait()
+        waited = time.perf_counter() - waited
+    evaluate("SimpleCNN", run_seed)
+    timings["evaluate"] = time.perf_counter() - t0 - waited
 
     t0 = _step(console, 5, total, "exporting TipNet to ONNX")
     onnx_path = export_onnx(run, out / "model.onnx")
@@ -164,6 +171,65 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     summary["report"] = {"markdown": str(report_md), "html": str(report_html)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     return summary
+
+
+class SimpleCNNTraining:
+    """SimpleCNN's training (the seed's recipe) into ``out``, for the demo to judge beside TipNet.
+
+    On a CPU of two cores or more it trains in a spawned process (silent) on half the cores from
+    the start of the ``with`` block, while TipNet trains and is judged here on the rest
+    (``threads_here``): a small network on two threads leaves much of the second core idle. The
+    numbers differ from training on all cores by float rounding only. Elsewhere (a GPU, one core)
+    it trains in turn, when ``wait`` is called. ``wait`` returns its training seconds."""
+
+    def __init__(self, dataset: Path, out: Path, cfg: DemoConfig, console: Console):
+        from .cpu import usable_cores
+        from .train import resolve_device
+
+        self.console = console
+        self.args = (dataset, out)
+        self.kwargs = dict(model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
+                           epochs=cfg.simplecnn_epochs, patience=cfg.simplecnn_patience, seed=cfg.seed, device=cfg.device)
+        cores = usable_cores()
+        beside = resolve_device(cfg.device).type == "cpu" and cores >= 2
+        self.job = None
+        if beside:
+            from .background import BackgroundJob
+            from .train import train
+
+            self.job = BackgroundJob("training SimpleCNN", train, *self.args, threads=cores // 2, progress=False,
+                                     **self.kwargs)
+        self.threads_here = cores - cores // 2 if beside else _torch_threads_now()
+        self.cores = cores
+
+    def __enter__(self) -> SimpleCNNTraining:
+        if self.job is not None:
+            self.job.__enter__()
+            self.console.print(f"SimpleCNN trains beside TipNet, in its own process on {self.cores // 2} of "
+                               f"{self.cores} cores")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.job is not None:
+            self.job.__exit__(*exc)
+
+    def wait(self) -> float:
+        if self.job is None:
+            from .train import train
+
+            t0 = time.perf_counter()
+            train(*self.args, **self.kwargs)
+            return time.perf_counter() - t0
+        with self.console.status("SimpleCNN is still training beside"):
+            summary, seconds = self.job.result()
+        self.console.print(f"SimpleCNN: best epoch {summary['best_epoch']} of {summary['epochs_run']}, trained in {seconds:.0f} s")
+        return seconds
+
+
+def _torch_threads_now() -> int:
+    import torch
+
+    return torch.get_num_threads()
 
 
 def _live_vs_truth(live_jsonl: Path, session_dir: Path) -> dict:
