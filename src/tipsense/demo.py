@@ -183,23 +183,21 @@ class SimpleCNNTraining:
     it trains in turn, when ``wait`` is called. ``wait`` returns its training seconds."""
 
     def __init__(self, dataset: Path, out: Path, cfg: DemoConfig, console: Console):
-        from .cpu import usable_cores
-        from .train import resolve_device
+        import torch
 
-        self.console = console
+        from .background import BackgroundJob
+        from .cpu import usable_cores
+        from .train import resolve_device, train
+
+        self.console, self.train = console, train
         self.args = (dataset, out)
         self.kwargs = dict(model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
                            epochs=cfg.simplecnn_epochs, patience=cfg.simplecnn_patience, seed=cfg.seed, device=cfg.device)
         cores = usable_cores()
         beside = resolve_device(cfg.device).type == "cpu" and cores >= 2
-        self.job = None
-        if beside:
-            from .background import BackgroundJob
-            from .train import train
-
-            self.job = BackgroundJob("training SimpleCNN", train, *self.args, threads=cores // 2, progress=False,
-                                     **self.kwargs)
-        self.threads_here = cores - cores // 2 if beside else _torch_threads_now()
+        self.job = BackgroundJob("training SimpleCNN", train, *self.args, threads=cores // 2, progress=False,
+                                 **self.kwargs) if beside else None
+        self.threads_here = cores - cores // 2 if beside else torch.get_num_threads()
         self.cores = cores
 
     def __enter__(self) -> SimpleCNNTraining:
@@ -215,21 +213,13 @@ class SimpleCNNTraining:
 
     def wait(self) -> float:
         if self.job is None:
-            from .train import train
-
             t0 = time.perf_counter()
-            train(*self.args, **self.kwargs)
+            self.train(*self.args, **self.kwargs)
             return time.perf_counter() - t0
         with self.console.status("SimpleCNN is still training beside"):
             summary, seconds = self.job.result()
         self.console.print(f"SimpleCNN: best epoch {summary['best_epoch']} of {summary['epochs_run']}, trained in {seconds:.0f} s")
         return seconds
-
-
-def _torch_threads_now() -> int:
-    import torch
-
-    return torch.get_num_threads()
 
 
 def _live_vs_truth(live_jsonl: Path, session_dir: Path) -> dict:
