@@ -1,8 +1,8 @@
 """One job in a spawned process beside the caller's own work, each on its share of the CPU cores.
 
-The demo trains SimpleCNN this way while TipNet trains in the main process. A small network
-trained on two threads leaves much of the second core idle; two networks on one thread each keep
-both busy.
+The demo trains SimpleCNN this way while TipNet trains in the main process, each on one of two
+cores: neither network's training keeps a second thread fully busy, so two at once finish sooner
+than one after the other on both cores.
 """
 
 from __future__ import annotations

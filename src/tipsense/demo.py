@@ -178,9 +178,11 @@ class SimpleCNNTraining:
 
     On a CPU of two cores or more it trains in a spawned process (silent) on half the cores from
     the start of the ``with`` block, while TipNet trains and is judged here on the rest
-    (``threads_here``): a small network on two threads leaves much of the second core idle. The
-    numbers differ from training on all cores by float rounding only. Elsewhere (a GPU, one core)
-    it trains in turn, when ``wait`` is called. ``wait`` returns its training seconds."""
+    (``threads_here``). On the demo's study this took 232 s in all, where the two trainings one
+    after the other on both cores took 268 s: neither network keeps a second thread fully busy,
+    and TipNet's evaluation fills the time SimpleCNN still needs. One thread instead of two rounds
+    floats otherwise, which moved both networks' test MSE by 7-10 % there. Elsewhere (a GPU, one
+    core) it trains in turn, when ``wait`` is called. ``wait`` returns its training seconds."""
 
     def __init__(self, dataset: Path, out: Path, cfg: DemoConfig, console: Console):
         import torch
