@@ -104,6 +104,13 @@ AUX_VISION_WEIGHT = 0.0
 # on the accuracy test's small free study (64x64 frames) frozen after 10 the test MSE was 53.1 mm²,
 # after 20 42.6, where the image path trained on by the windows gave 33.2. 0: off.
 VISION_PRETRAIN_EPOCHS = 20
+# Vision first with each frame's loss weighted by 1 + this times how far its target lies from the
+# training mean (in target standard deviations), so that the bend's extremes, where the camera-only
+# estimate under-reaches, count for more. 0: every frame alike. Off, though close: at 2 it was
+# better on all five of the demo's three splits, its time split and the seed-1 study (0.92x in the
+# geometric mean), but 1.09x on the accuracy test's small free study (48.1 against 44.0 mm²),
+# where tests/test_train_accuracy.py asks for a tenth of the mean baseline's 452.6 (docs/models.md).
+VISION_EXTREME_WEIGHT = 0.0
 # fusion "gated": refit the gate on the validation takes after training (tipsense.gate_fit), where
 # the two estimates disagree as they will on takes never seen. Off: on three trained runs it moved
 # the test MSE from 113.5 to 107.6, 397.2 to 493.0 and 243.6 to 222.8 mm² (two validation takes
@@ -411,7 +418,7 @@ def _probe_loss(probe: nn.Module, out, xyz: torch.Tensor, learn: torch.Tensor, m
 
 
 def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, lr: float,
-                    progress=None, task=None) -> list[float]:
+                    extreme_weight: float = 0.0, progress=None, task=None) -> list[float]:
     """VISION_PRETRAIN_EPOCHS: ``epochs`` of the image path alone on single frames; returns each
     epoch's standardised train MSE. The servo, the recent past and the head stay untouched."""
     head = vision_head_for(model)
@@ -428,7 +435,7 @@ def pretrain_vision(model, batcher: Batcher, *, epochs: int, seed: int, jitter, 
         for g in optimizer.param_groups:  # the same cosine decay as the main training
             g["lr"] = lr * 0.5 * (1 + np.cos(np.pi * epoch / epochs))
         for chunk in chunks:
-            loss, n = vision_step(model, head, optimizer, batcher, chunk, jitter)
+            loss, n = vision_step(model, head, optimizer, batcher, chunk, jitter, extreme_weight)
             total += loss * n
             count += n
             if progress is not None:
@@ -464,14 +471,19 @@ def vision_head_for(model) -> nn.Module:
     return model.vision_head if model.gated else vision_probe(model).to(model.target_mean.device)
 
 
-def vision_step(model, head: nn.Module, optimizer, batcher: Batcher, chunk: list[tuple[int, int]], jitter):
-    """One step of vision first on the single frames ``chunk``; returns (standardised MSE, frames scored)."""
+def vision_step(model, head: nn.Module, optimizer, batcher: Batcher, chunk: list[tuple[int, int]], jitter,
+                extreme_weight: float = 0.0):
+    """One step of vision first on the single frames ``chunk``; returns (standardised MSE, frames
+    scored). ``extreme_weight``: VISION_EXTREME_WEIGHT (the MSE is then the weighted one)."""
     x, _, _, learn, xyz, _ = batcher.batch(chunk, 1)
     if jitter is not None:
         x = jitter(x)
     w = learn[:, 0].float()
+    target = (xyz[:, 0] - model.target_mean) / model.target_std
+    if extreme_weight:
+        w = w * (1.0 + extreme_weight * target.norm(dim=-1))
     z = model.image_features(x[:, 0])[:, :model.features]
-    err = (head(z) - (xyz[:, 0] - model.target_mean) / model.target_std).pow(2).sum(-1)
+    err = (head(z) - target).pow(2).sum(-1)
     loss = (err * w).sum() / (w.sum().clamp_min(1.0) * 3)
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -681,6 +693,7 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
         config.setdefault("stop_on", STOP_ON)
         config.setdefault("vision_pretrain_epochs", VISION_PRETRAIN_EPOCHS)
         config.setdefault("freeze_vision", bool(FREEZE_VISION and config["vision_pretrain_epochs"] > 0))
+        config.setdefault("vision_extreme_weight", VISION_EXTREME_WEIGHT)
         config.setdefault("gate_lr_factor", GATE_LR_FACTOR)
         config.setdefault("vision_lr_factor", VISION_LR_FACTOR)
     torch.manual_seed(config["seed"])
@@ -710,7 +723,8 @@ def fit(dataset, work: Path | None, out: Path, *, config: dict[str, Any], resume
                       console=Console(stderr=True), disable=not progress, transient=True) as bar:
             task = bar.add_task("  frames (vision first)", total=None)
             pretrain_losses = pretrain_vision(net, batcher, epochs=int(config["vision_pretrain_epochs"]),
-                                              seed=config["seed"], jitter=jitter, lr=VISION_PRETRAIN_LR, progress=bar, task=task)
+                                              seed=config["seed"], jitter=jitter, lr=VISION_PRETRAIN_LR,
+                                              extreme_weight=float(config["vision_extreme_weight"]), progress=bar, task=task)
     if config.get("freeze_vision"):
         freeze_vision(net)
     ema = weight_average(net)
