@@ -103,6 +103,7 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "vision-first-5": ({}, {"VISION_PRETRAIN_EPOCHS": 5}),
     "vision-first-30": ({}, {"VISION_PRETRAIN_EPOCHS": 30}),  # the frozen image path fitted for longer
     "vision-extremes-1": ({}, {"VISION_EXTREME_WEIGHT": 1.0}),  # vision first paying more for the bend's extremes
+    "vision-extremes-1.5": ({}, {"VISION_EXTREME_WEIGHT": 1.5}),
     "vision-extremes-2": ({}, {"VISION_EXTREME_WEIGHT": 2.0}),
     "servo-drift-0.3-gated": ({}, {"SERVO_DRIFT_SHARE": 0.3}),  # lying angles teach the gate when to open?
     "gate-fit-val": ({}, {"FIT_GATE_ON_VAL": True}),  # the gate refitted on the validation takes after training
