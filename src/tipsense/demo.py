@@ -120,11 +120,11 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
             # The baselines are fitted and judged on exactly the networks' split.
             baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed)
                          for name in ("mean", "servo", "servo-history", "werner")}
-        waited = time.perf_counter()
+        wait_started = time.perf_counter()
         timings["train_simplecnn"] = simplecnn.wait()
-        waited = time.perf_counter() - waited
+        waited = time.perf_counter() - wait_started
     evaluate("SimpleCNN", run_seed)
-    timings["evaluate"] = time.perf_counter() - t0 - waited
+    timings["evaluate"] = time.perf_counter() - t0 - waited  # the evaluation's own time, not the wait
 
     t0 = _step(console, 5, total, "exporting TipNet to ONNX")
     onnx_path = export_onnx(run, out / "model.onnx")
