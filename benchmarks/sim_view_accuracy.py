@@ -3,7 +3,8 @@ direction) matches tracing the actual loaded shape ray by ray, at the traced res
 
 Prints one line per shape, then one JSON line: the median |v| error (mm along the tube) of pixels
 where both see the wall, and the share of pixels where one sees the base and the other the wall;
-also how much of the image the base and a marker on it take at each bend (three builds).
+also how much of the image the base and a marker on it take at each bend (three builds), and how
+much the grey image TipNet reads changes per 5 degrees of bend out to 80.
 """
 
 from __future__ import annotations
@@ -51,9 +52,41 @@ def main(size=(480, 360)) -> dict:
         rs = [x for x in visible if x["bend_deg"] == bend]
         print(f"bend {bend:2d} deg: base {min(x['base_pct'] for x in rs):.1f}-{max(x['base_pct'] for x in rs):.1f} % "
               f"of the image, marker {min(x['marker_pct'] for x in rs):.2f}-{max(x['marker_pct'] for x in rs):.2f} %")
-    out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": rows, "base_visible": visible}
+    change = image_change_by_bend(size)
+    for c in change["steps"]:
+        print(f"bend {c['from_deg']:2.0f} -> {c['to_deg']:2.0f} deg: the 120x90 grey image moves "
+              f"{c['mean_abs_change_sd']:.3f} image sd (noise floor {change['noise_floor_sd']:.3f})")
+    out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": rows, "base_visible": visible,
+           "image_change": change}
     print(json.dumps(out))
     return out
+
+
+def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float = 80.0, repeats: int = 6) -> dict:
+    """How much the grey image TipNet reads (box-reduced by 4) changes per step of bend, free finger,
+    build A, default look: the mean |change| between frames ``step_deg`` apart, in units of the
+    images' standard deviation, each a mean of ``repeats`` renders so that sensor noise cancels; and
+    the same between two such means at one bend (the noise floor). Even steps out to the largest
+    bends mean the camera does not go blind there: under-reach is not for want of signal."""
+    from tipsense.sim.kinematics import draw_build
+    from tipsense.sim.renderer import CameraRenderer, Look
+
+    ren = CameraRenderer(draw_build(np.random.default_rng(0), "A"), "cam0", size, Look())
+    w, h = size[0] // 4, size[1] // 4
+
+    def grey(bend: float) -> np.ndarray:
+        frames = [ren.render_rest(bend, 0.0).astype(np.float32).mean(2) for _ in range(repeats)]
+        return np.mean(frames, 0)[: h * 4, : w * 4].reshape(h, 4, w, 4).mean((1, 3))
+
+    bends = np.arange(0.0, top_deg + step_deg / 2, step_deg)
+    images = [grey(float(b)) for b in bends]
+    sd = float(np.std(np.stack(images)))
+    steps = [{"from_deg": float(a), "to_deg": float(b),
+              "mean_abs_change_sd": round(float(np.abs(images[i + 1] - images[i]).mean()) / sd, 4)}
+             for i, (a, b) in enumerate(zip(bends[:-1], bends[1:]))]
+    mid = float(bends[len(bends) // 2])
+    floor = round(float(np.abs(grey(mid) - grey(mid)).mean()) / sd, 4)
+    return {"step_deg": step_deg, "noise_floor_sd": floor, "steps": steps}
 
 
 if __name__ == "__main__":

@@ -117,6 +117,9 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "freeze-vision": ({}, {**UNFROZEN, "FREEZE_VISION": True}),  # frozen after 10 epochs of vision first
     "freeze-vision-lr-10": ({}, {**UNFROZEN, "FREEZE_VISION": True, "GATE_LR_FACTOR": 10.0}),
     "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
+    # the image path's capacity: twice the channels (4x the multiply-adds), with two cameras or one
+    "wide": ({"arch": {"widths": [16, 32, 64]}}, {}),
+    "one-camera-wide": ({"cameras": ["cam0"], "arch": {"widths": [16, 32, 64]}}, {}),
 }
 
 
