@@ -120,6 +120,8 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     # the image path's capacity: twice the channels (4x the multiply-adds), with two cameras or one
     "wide": ({"arch": {"widths": [16, 32, 64]}}, {}),
     "one-camera-wide": ({"cameras": ["cam0"], "arch": {"widths": [16, 32, 64]}}, {}),
+    # the last map read at 15x11 (no max after the last layer), as SimpleCNN reads its 14x14
+    "map-15x11": ({"arch": {"max_pools": [1, 2, 1]}}, {}),
 }
 
 
