@@ -54,7 +54,7 @@ def main(size=(480, 360)) -> dict:
               f"of the image, marker {min(x['marker_pct'] for x in rs):.2f}-{max(x['marker_pct'] for x in rs):.2f} %")
     change = image_change_by_bend(size)
     for c in change["steps"]:
-        print(f"bend {c['from_deg']:2.0f} -> {c['to_deg']:2.0f} deg: the 120x90 grey image moves "
+        print(f"bend {c['from_deg']:2.0f} -> {c['to_deg']:2.0f} deg: TipNet's grey input moves "
               f"{c['mean_abs_change_sd']:.3f} image sd (noise floor {change['noise_floor_sd']:.3f})")
     out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": rows, "base_visible": visible,
            "image_change": change}
@@ -63,20 +63,21 @@ def main(size=(480, 360)) -> dict:
 
 
 def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float = 80.0, repeats: int = 6) -> dict:
-    """How much the grey image TipNet reads (box-reduced by 4) changes per step of bend, free finger,
-    build A, default look: the mean |change| between frames ``step_deg`` apart, in units of the
-    images' standard deviation, each a mean of ``repeats`` renders so that sensor noise cancels; and
-    the same between two such means at one bend (the noise floor). Even steps out to the largest
-    bends mean the camera does not go blind there: under-reach is not for want of signal."""
+    """How much the grey image TipNet reads (``tipsense.preprocess.luma_small``, as prepare and the
+    live estimator reduce a frame) changes per step of bend, free finger, build A, default look: the
+    mean |change| between frames ``step_deg`` apart, in units of the images' standard deviation,
+    each a mean of ``repeats`` renders so that sensor noise cancels; and the same between two such
+    means at one bend (the noise floor). Even steps out to the largest bends mean the camera does
+    not go blind there: under-reach is not for want of signal."""
+    from tipsense.preprocess import luma_size, luma_small
     from tipsense.sim.kinematics import draw_build
     from tipsense.sim.renderer import CameraRenderer, Look
 
     ren = CameraRenderer(draw_build(np.random.default_rng(0), "A"), "cam0", size, Look())
-    w, h = size[0] // 4, size[1] // 4
+    small = luma_size(*size)
 
     def grey(bend: float) -> np.ndarray:
-        frames = [ren.render_rest(bend, 0.0).astype(np.float32).mean(2) for _ in range(repeats)]
-        return np.mean(frames, 0)[: h * 4, : w * 4].reshape(h, 4, w, 4).mean((1, 3))
+        return np.mean([luma_small(ren.render_rest(bend, 0.0), small).astype(np.float32) for _ in range(repeats)], 0)
 
     bends = np.arange(0.0, top_deg + step_deg / 2, step_deg)
     images = [grey(float(b)) for b in bends]
@@ -84,8 +85,8 @@ def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float 
     steps = [{"from_deg": float(a), "to_deg": float(b),
               "mean_abs_change_sd": round(float(np.abs(images[i + 1] - images[i]).mean()) / sd, 4)}
              for i, (a, b) in enumerate(zip(bends[:-1], bends[1:]))]
-    mid = float(bends[len(bends) // 2])
-    floor = round(float(np.abs(grey(mid) - grey(mid)).mean()) / sd, 4)
+    mid = len(bends) // 2  # a second set of renders at one bend against the first
+    floor = round(float(np.abs(grey(float(bends[mid])) - images[mid]).mean()) / sd, 4)
     return {"step_deg": step_deg, "noise_floor_sd": floor, "steps": steps}
 
 

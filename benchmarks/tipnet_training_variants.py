@@ -32,6 +32,7 @@ from tipsense.train import train
 # figures in docs/models.md measured before a default changed say which default they varied.
 SOFTARGMAX_TRUNK = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "max_pools": None, "spatial": "softargmax"}
 POOLED_CONV5 = {"stem": "conv", "widths": [8, 16, 32], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
+WIDE = {"widths": [16, 32, 64]}  # twice the default's channels
 # The default before FREEZE_VISION: 10 epochs of vision first, then the windows train the image path on.
 UNFROZEN = {"FREEZE_VISION": False, "VISION_PRETRAIN_EPOCHS": 10}
 
@@ -118,8 +119,8 @@ VARIANTS: dict[str, tuple[dict, dict]] = {
     "freeze-vision-lr-10": ({}, {**UNFROZEN, "FREEZE_VISION": True, "GATE_LR_FACTOR": 10.0}),
     "no-servo-pooled-conv5": ({"servo": False, "arch": POOLED_CONV5}, {}),
     # the image path's capacity: twice the channels (4x the multiply-adds), with two cameras or one
-    "wide": ({"arch": {"widths": [16, 32, 64]}}, {}),
-    "one-camera-wide": ({"cameras": ["cam0"], "arch": {"widths": [16, 32, 64]}}, {}),
+    "wide": ({"arch": WIDE}, {}),
+    "one-camera-wide": ({"cameras": ["cam0"], "arch": WIDE}, {}),
     # the last map read at 15x11 (no max after the last layer), as SimpleCNN reads its 14x14
     "map-15x11": ({"arch": {"max_pools": [1, 2, 1]}}, {}),
 }
