@@ -5,8 +5,8 @@ Fidelity: for each shape, the rasteriser's fields (``CameraRenderer.fields``: wh
 s mm along the tube or the socket top) against rays sphere-traced from the same camera through the
 same lens into the tube whose centre line is sampled every 0.05 mm (a k-d tree gives the distance to
 it, and s between samples follows the tangent), on every 4th pixel of each 4th row: the median and 90th percentile |s| error where both see the
-wall, and the share of pixels where one sees the socket and the other the wall. The rasteriser bends
-a mesh (2 mm rows at most, 64 columns) along 48 centre-line stations and interpolates across each
+wall (in mm, and the 90th percentile in pixels: the error over the change of s per pixel there), and the share of pixels where one sees the socket and the other the wall. The rasteriser bends
+a mesh (at 480 px wide 2 mm rows at most and 64 columns, coarser for smaller pictures) along 48 centre-line stations and interpolates across each
 triangle in the picture, so this is what those shortcuts cost. Prints one line per shape, then one
 JSON line.
 """
@@ -105,8 +105,15 @@ def fidelity(size=(480, 360)) -> list:
                 fast_s, fast_base = f["s"][rows, cols], f["base"][rows, cols]
                 wall = ~base & ~fast_base
                 err = np.abs(fast_s - s)[wall]
+                # in pixels: the error over how much s changes from one pixel to the next there (the
+                # samples are a regular grid, STEP_PX apart); a mm near the lens is many pixels, at the base few
+                grid = (len(np.unique(rows)), len(np.unique(cols)))
+                g_r, g_c = np.gradient(np.where(base, np.nan, s).reshape(grid))
+                mm_per_px = (np.hypot(g_r, g_c).ravel() / STEP_PX)[wall]
+                err_px = (err / mm_per_px)[np.isfinite(mm_per_px) & (mm_per_px > 0)]
                 rows_out.append({"camera": cam, "shape": name, "median_s_err_mm": round(float(np.median(err)), 4),
                                  "p90_s_err_mm": round(float(np.percentile(err, 90)), 3),
+                                 "p90_err_px": round(float(np.percentile(err_px, 90)), 3),
                                  "base_wall_mismatch": round(float(np.mean(base != fast_base)), 4)})
                 print(rows_out[-1])
     return rows_out

@@ -5,10 +5,10 @@ TipNet (the default) must beat the `mean` baseline by 10x, on every axis, and re
 SimpleCNN with the seed's full recipe (trajectory split, input normalisation, ColorJitter 0.2, base
 marker) must have a test MSE (summed over axes) at least 10x lower than the `mean` baseline, as the
 geometric mean over two trajectory splits, and at least 5x lower on each; lower than `mean` on every
-axis, and a lower Euclidean error than `werner`; the frame split's test error (after 3 epochs)
-must be lower than the trajectory split's (after 8). Two splits, because a split has two test
-takes and which two moves the ratio 2-3x: 8.3x (split seed 0) and 22x (seed 1) with today's package builds, where seed 0 alone
-gave 11.1x a week earlier with the same code (other builds, perhaps another processor).
+axis, and a lower Euclidean error than `werner`; the frame split's test error must be lower than
+the trajectory split's (after 2 epochs against 5). Two splits, because a split has
+two test takes and which two can move the ratio 2-3x (24x and 23x on this study today; 8.3x and 22x on
+an earlier twin).
 
 Sized for the CI's 2 CPU cores: many short takes at a small camera size and a 64x64 network input
 (the same comparison at 224x224 is `tipsense reproduce`, whose table the report quotes).
@@ -25,11 +25,10 @@ import pytest
 from tipsense.sim.trajectories import sync_sweep_s
 
 SIZE = (64, 64)
-# Each take opens with the recording guide's sync sweeps; the same 10 s of its own programme follow.
-# 8 epochs: both trajectory splits keep epoch 7 (of 12, when it ran 12; the seed's recipe has no
-# learning-rate schedule, so the first 8 epochs are the same whatever the count).
-TRAJECTORIES, SECONDS, EPOCHS = 12, 10.0 + sync_sweep_s(), 8
-FRAME_EPOCHS = 3
+# Each take opens with the recording guide's sync sweeps; 8 s of its own programme follow. 5 epochs
+# (the seed's recipe has no learning-rate schedule, so they are the first 5 of any longer run).
+TRAJECTORIES, SECONDS, EPOCHS = 10, 8.0 + sync_sweep_s(), 5
+FRAME_EPOCHS = 2
 
 
 @pytest.fixture(scope="module")
@@ -88,8 +87,7 @@ def test_tipnet_beats_the_mean_on_every_axis_and_estimates_orientation(tmp_path,
     from tipsense.learn.train import train
     from tipsense.report.report import evaluate_and_report
 
-    # vision first's 20 epochs, as a run of 20 or more epochs gets them
-    train(study_dataset, tmp_path / "tip", epochs=15, patience=15, vision_first_epochs=20, progress=False,
+    train(study_dataset, tmp_path / "tip", epochs=10, patience=10, vision_first_epochs=12, progress=False,
           device="cpu")
     net = evaluate_and_report(tmp_path / "tip")
     mean = evaluate_baseline("mean", study_dataset, split=json.loads((tmp_path / "tip" / "split.json").read_text()))

@@ -73,7 +73,7 @@ class CameraRenderer:
         self._scenes = (progs["wall"], progs["socket"])  # the two share the vertex shader and its uniforms
         self._tone = progs["tone"]
         r_in = build.inner_radius_mm
-        verts, wall_tris, socket_tris = tube_mesh(build.length_mm, r_in)
+        verts, wall_tris, socket_tris = tube_mesh(build.length_mm, r_in, w)
         self._objects = []
         vbo, wall_ibo, socket_ibo = (ctx.buffer(a.tobytes()) for a in (verts, wall_tris, socket_tris))
         self._vaos = [ctx.vertex_array(prog, [(vbo, "3f", "in_vert")], index_buffer=ibo, index_element_size=4)

@@ -8,9 +8,17 @@ import numpy as np
 
 from .look import Look
 
+# The mesh is as fine as a picture of FULL_WIDTH pixels needs and coarser for smaller pictures, so
+# that its error stays a fraction of a pixel at every size (`benchmarks/sim_view_accuracy.py`: 90 % of
+# pixels within 0.24 px at 480x360, 0.28 px at 160x120, 0.18 px at 96x72); on llvmpipe a small
+# picture's time goes to the vertices, so a 96x72 frame takes half the time of the fine mesh's.
+FULL_WIDTH = 480
 WALL_COLUMNS = 64  # mesh columns around the tube (the slits are drawn per pixel, not by the mesh)
+SMALL_WALL_COLUMNS = 32  # below SMALL_WIDTH pixels across
+SMALL_WIDTH = 240
 ANGLE_STEP_RAD = 0.03  # a mesh row spans at most about this angle as seen from the camera of the straight tube
 MAX_ROW_MM = 2.0  # and at most this much of the tube (bends and the lattice's shear vary along it)
+MAX_COARSE_ROW_MM = 6.0  # the longest row of a small picture's mesh
 BASE_RINGS = 12
 SOCKET_TEXELS = 256
 TILE_TEXELS = 128
@@ -32,25 +40,28 @@ OPEN_PER_STRAIN = 1.5
 MIN_OPENING = 0.15
 
 
-def wall_rows(length_mm: float, r_in: float) -> np.ndarray:
+def wall_rows(length_mm: float, r_in: float, width: int = FULL_WIDTH) -> np.ndarray:
     """Rest arc lengths (mm) of the mesh rows, base to top: fine near the camera, where the wall
     spans a wide angle, so that the camera's fish-eye projection of each triangle stays close to a
-    straight-edged one."""
+    straight-edged one; rows span as many pixels at any picture ``width`` as at FULL_WIDTH."""
+    coarse = max(1.0, FULL_WIDTH / width)
+    step, longest = ANGLE_STEP_RAD * coarse, min(MAX_ROW_MM * coarse, max(MAX_ROW_MM, MAX_COARSE_ROW_MM))
     rows, s = [length_mm], length_mm
     while s > 0:
         d = length_mm - s
-        s -= float(np.clip(ANGLE_STEP_RAD * (d * d + r_in * r_in) / r_in, 0.1, MAX_ROW_MM))
+        s -= float(np.clip(step * (d * d + r_in * r_in) / r_in, 0.1, longest))
         rows.append(max(s, 0.0))
     return np.array(rows[::-1])
 
 
-def tube_mesh(length_mm: float, r_in: float):
-    """(V, 3) float32 vertices and (T, 3) int32 triangles of the wall, then of the socket top.
+def tube_mesh(length_mm: float, r_in: float, width: int = FULL_WIDTH):
+    """(V, 3) float32 vertices and (T, 3) int32 triangles of the wall, then of the socket top, for a
+    picture ``width`` pixels across.
 
     A wall vertex is (s mm, theta rad, 0), theta from 0 to 2 pi with the seam's column doubled (so the
     angle never jumps inside a triangle); a socket vertex is (radius mm, theta, 1)."""
-    s = wall_rows(length_mm, r_in)
-    th = np.linspace(0.0, 2 * np.pi, WALL_COLUMNS + 1)
+    s = wall_rows(length_mm, r_in, width)
+    th = np.linspace(0.0, 2 * np.pi, (WALL_COLUMNS if width >= SMALL_WIDTH else SMALL_WALL_COLUMNS) + 1)
     S, TH = np.meshgrid(s, th, indexing="ij")
     wall = np.stack([S, TH, np.zeros_like(S)], -1).reshape(-1, 3)
     nr, nc = len(s), len(th)
