@@ -3,18 +3,24 @@ benchmarks: each step writes one folder or one JSON file under a work directory 
 when an earlier run completed it, so a long benchmark resumes where it stopped.
 
 Steps talk to tipsense only through its CLI and the files it documents (docs/formats.md), so the
-benchmarks keep working while the package's modules move.
+benchmarks keep working while the package's modules move. Each step is its own process: where the
+system can fork, a child of this process that has the heavy libraries imported already (torch,
+its compiler front end that the optimisers load, pandas, scikit-learn: about 4.5 s of every
+training's start-up here), else a fresh `python -m tipsense.cli`.
 """
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,6 +61,64 @@ class StepFailed(RuntimeError):
     """A pipeline command exited non-zero or printed something unreadable."""
 
 
+# Imported once by the benchmark so that every forked step starts with them (importing is no work
+# torch does on threads, so forking after it is safe); any of them missing is simply not preloaded.
+# torch's compiler front end (2 s) only for the verbs that build an optimiser.
+PRELOAD = ("torch", "kornia.augmentation", "pandas", "pyarrow.parquet", "scipy.signal", "sklearn.decomposition",
+           "av", "tipsense.cli")
+PRELOAD_FOR = {"train": ("torch._dynamo",)}
+
+
+def _preload(verb: str) -> None:
+    for name in PRELOAD + PRELOAD_FOR.get(verb, ()):
+        if name not in sys.modules:
+            try:
+                importlib.import_module(name)
+            except ImportError:
+                pass
+
+
+def run_forked(args: list[str], env: dict[str, str], threads: int) -> subprocess.CompletedProcess:
+    """``tipsense ARGS`` in a forked child of this process: its own memory, exit code and output (read
+    back as text), as ``subprocess.run(..., capture_output=True, text=True)`` gives them."""
+    _preload(args[0] if args else "")
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:  # the child: never returns into the benchmark
+            code = 1
+            try:
+                os.dup2(out.fileno(), 1)
+                os.dup2(err.fileno(), 2)
+                os.environ.clear()
+                os.environ.update(env)
+                import torch
+
+                torch.set_num_threads(threads)  # the environment's thread counts were read at import
+                from tipsense.cli import app
+
+                app(args=args, prog_name="tipsense")
+                code = 0
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+                if isinstance(e.code, str):
+                    print(e.code, file=sys.stderr)
+            except BaseException:  # noqa: BLE001 - the child reports everything, as a process would
+                traceback.print_exc()
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+        _, status = os.waitpid(pid, 0)
+        code = os.waitstatus_to_exitcode(status)
+        texts = []
+        for f in (out, err):
+            f.seek(0)
+            texts.append(f.read().decode("utf-8", "replace"))
+    return subprocess.CompletedProcess(["tipsense", *args], code, *texts)
+
+
 @dataclass
 class Steps:
     """Runs CLI commands as resumable steps, with ``threads`` torch/BLAS threads each, printing
@@ -77,7 +141,11 @@ class Steps:
     def _run(self, argv: list[str], what: str) -> tuple[str, float]:
         self.say(f"  {what} ...")
         t0 = time.perf_counter()
-        p = subprocess.run(argv, capture_output=True, text=True, env=self._env())
+        prefix = tipsense_command()
+        if hasattr(os, "fork") and argv[:len(prefix)] == prefix:
+            p = run_forked([str(a) for a in argv[len(prefix):]], self._env(), self.threads)
+        else:
+            p = subprocess.run(argv, capture_output=True, text=True, env=self._env())
         took = time.perf_counter() - t0
         self.seconds += took
         if p.returncode != 0:

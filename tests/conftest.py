@@ -40,3 +40,11 @@ def tiny_study(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "study"
     simulate_study(out, trajectories=3, seconds=6.0, marker=True, seed=0, size=(160, 120), progress=False)
     return out
+
+
+def pytest_collection_modifyitems(config, items):
+    """Files holding slow tests run first: the two xdist workers take files in this order, so the
+    long end-to-end files start at once and the many short ones fill in around them, instead of a
+    long file starting last and running on alone."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: each file keeps its order

@@ -35,6 +35,7 @@ def study_folder(root: Path) -> Path:
     return size / "mixed-0"
 
 
+@pytest.mark.slow
 def test_every_model_is_judged_on_the_same_test_takes(first_run):
     root, p = first_run
     summary = json.loads(p.stdout.strip().splitlines()[-1])
@@ -53,6 +54,7 @@ def test_every_model_is_judged_on_the_same_test_takes(first_run):
     assert "under_reach" in study["models"]["simplecnn"]
 
 
+@pytest.mark.slow
 def test_ratios_and_geometric_mean_come_from_the_clis_figures(first_run):
     root, p = first_run
     summary = json.loads(p.stdout.strip().splitlines()[-1])
@@ -64,6 +66,7 @@ def test_ratios_and_geometric_mean_come_from_the_clis_figures(first_run):
     assert math.isfinite(summary["geomean"]["default/servo-history"])
 
 
+@pytest.mark.slow
 def test_report_and_plot_are_written(first_run):
     root, p = first_run
     md = (root / "out" / "accuracy.md").read_text()
@@ -72,6 +75,7 @@ def test_report_and_plot_are_written(first_run):
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_rerun_resumes_and_an_interrupted_step_is_redone(first_run):
     root, first = first_run
     args = ["--work", root / "work", "--out", root / "out2", "--studies", "mixed-0", *TINY]

@@ -37,6 +37,7 @@ def curve(tmp_path_factory):
     return root, json.loads(p.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow
 def test_each_point_trains_on_its_count_and_tests_on_the_held_out_takes(curve):
     root, result = curve
     assert [p["train_takes"] for p in result["points"]] == [1, 2]
@@ -54,6 +55,7 @@ def test_each_point_trains_on_its_count_and_tests_on_the_held_out_takes(curve):
         assert p["mse_sum_mm2"]["mean"] > 0
 
 
+@pytest.mark.slow
 def test_plot_is_written_to_out_and_to_the_docs_path(curve):
     root, result = curve
     png = (root / "out" / "learning_curve.png").read_bytes()

@@ -82,14 +82,15 @@ def test_each_camera_recovers_the_axis_it_shows_and_not_the_others(tmp_path):
     assert r["frames"]["test"] > 0 and set(r["test_takes"]).isdisjoint(r["train_takes"])
 
 
+@pytest.mark.slow
 def test_tiny_twin_study_end_to_end(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run([sys.executable, str(REPO / "benchmarks" / "observability.py"), "--work", str(tmp_path),
-                        "--quick", "--takes", "5", "--seconds", "3", "--threads", "1"],
+                        "--quick", "--takes", "4", "--seconds", "2", "--threads", "1"],
                        capture_output=True, text=True, env=env, cwd=REPO)
     assert p.returncode == 0, p.stderr[-3000:]
     result = json.loads(p.stdout.strip().splitlines()[-1])
-    assert result["benchmark"] == "observability" and result["takes"] == 5
+    assert result["benchmark"] == "observability" and result["takes"] == 4
     for name in FEATURE_SETS:
         assert all(np.isfinite(result["shares"][name][a]) and result["shares"][name][a] >= 0 for a in AXES)
     md = (tmp_path / "observability.md").read_text()

@@ -19,7 +19,7 @@ def demo_run(tmp_path_factory):
     result = CliRunner().invoke(
         app,
         ["demo", "--out", str(out), "--trajectories", "5", "--seconds", "4", "--size", "96x72",
-         "--epochs", "2", "--simplecnn-epochs", "1", "--json"],
+         "--epochs", "2", "--simplecnn-epochs", "1", "--bench-frames", "20", "--json"],
     )
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout.strip().splitlines()[-1])

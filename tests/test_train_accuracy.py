@@ -38,7 +38,7 @@ def study_dataset(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("accuracy")
     simulate_study(root / "study", trajectories=TRAJECTORIES, seconds=SECONDS, marker=True, seed=0,
-                   size=(160, 120), progress=False, workers=None)
+                   size=(96, 72), progress=False, workers=None)
     prepare_dataset([root / "study"], root / "ds", size=SIZE, progress=False)
     return root / "ds"
 

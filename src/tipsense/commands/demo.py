@@ -21,6 +21,7 @@ def demo(
     conditions: str = typer.Option("free,contact,payload,push", "--conditions", help="Scenarios mixed over the takes."),
     seed: int = typer.Option(0, "--seed", help="Random seed for the study and the training."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
+    bench_frames: int = typer.Option(150, "--bench-frames", min=10, help="Frames the bench stage times per model and backend."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object (last line)."),
 ):
     """The whole chain on the simulator: record, prepare, train, evaluate, export, run live, bench, report."""
@@ -30,7 +31,7 @@ def demo(
     from ..pipelines.demo import DemoConfig, run_demo
 
     cfg = DemoConfig(trajectories=trajectories, seconds=seconds, size=parse_size(size), epochs=epochs,
-                     simplecnn_epochs=simplecnn_epochs, seed=seed, device=device,
+                     simplecnn_epochs=simplecnn_epochs, seed=seed, device=device, bench_frames=bench_frames,
                      conditions=tuple(c.strip() for c in conditions.split(",") if c.strip()))
     console = Console(stderr=True)
     summary = run_demo(out, cfg, console=console)
