@@ -34,12 +34,17 @@ def _one_thread():
 
 @pytest.fixture(scope="session")
 def tiny_study(tmp_path_factory) -> Path:
-    """A 3-session simulated study (~6 s each after the flash, 160x120, marker on, seed 0)."""
+    """A 3-session simulated study (~6 s each after the flash, 160x120, marker on, seed 0), made once
+    for all workers."""
+    from session_cache import built_once
+
     from tipsense.sim.study import simulate_study
 
-    out = tmp_path_factory.mktemp("sim") / "study"
-    simulate_study(out, trajectories=3, seconds=6.0, marker=True, seed=0, size=(160, 120), progress=False)
-    return out
+    def simulate(folder: Path) -> None:
+        simulate_study(folder / "study", trajectories=3, seconds=6.0, marker=True, seed=0, size=(160, 120),
+                       progress=False)
+
+    return built_once(tmp_path_factory, "tiny_study", simulate) / "study"
 
 
 def pytest_collection_modifyitems(config, items):

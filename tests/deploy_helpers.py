@@ -3,6 +3,7 @@ statistics measured on the frames) and H.264 clips of moving-target frames writt
 
 from __future__ import annotations
 
+import os
 from fractions import Fraction
 from pathlib import Path
 
@@ -13,6 +14,8 @@ import torch
 from tipsense.data.preprocess import to_unit_float
 from tipsense.models import build_model, save_model
 from tipsense.prepare.reduce import RESIZE_NAME, resize_frame
+
+from session_cache import built_once
 
 W, H, FPS = 160, 120, 30
 INPUT = (64, 64)  # small, so the tests stay fast on 2 shared cores
@@ -75,50 +78,45 @@ def make_model_folder(
     return run
 
 
-_PREPARED: dict[str, Path] = {}
-_TRAINED: dict[tuple[str, str], Path] = {}
+def _name(study: Path) -> str:
+    """A folder name for what is made from ``study`` (the tiny study, or another a test made)."""
+    return "-".join(study.parts[-3:]).replace(os.sep, "-")
 
 
 def prepared_dataset(tmp_path_factory, study: Path) -> Path:
-    """The tiny study through `prepare` (colour cache at 64x64, luma cache 40x30), once per process."""
-    key = str(study)
-    if key not in _PREPARED:
-        from tipsense.prepare.build import prepare_dataset
+    """The study through `prepare` (colour cache at 64x64, luma cache 40x30), once per test session."""
+    from tipsense.prepare.build import prepare_dataset
 
-        root = tmp_path_factory.mktemp("prepared")
-        prepare_dataset([study], root / "dataset", size=INPUT, progress=False, threads=1)
-        _PREPARED[key] = root / "dataset"
-    return _PREPARED[key]
+    def prepare(folder: Path) -> None:
+        prepare_dataset([study], folder / "dataset", size=INPUT, progress=False, threads=1)
+
+    return built_once(tmp_path_factory, f"prepared-{_name(study)}", prepare) / "dataset"
 
 
 def trained_run(tmp_path_factory, study: Path) -> Path:
-    """A model trained for a few epochs on the tiny simulated study (prepared at 64x64), made once
-    per test process and shared by the deployment tests that need a model that has learned."""
-    key = (str(study), "simplecnnmini")
-    if key not in _TRAINED:
-        from tipsense.learn.train import train
+    """A model trained for a few epochs on the study (prepared at 64x64), made once per test session
+    and shared by the deployment tests that need a model that has learned."""
+    from tipsense.learn.train import train
 
-        root = tmp_path_factory.mktemp("trained")
-        train(prepared_dataset(tmp_path_factory, study), root / "run", model="simplecnnmini", split="frame",
+    def fit(folder: Path) -> None:
+        train(prepared_dataset(tmp_path_factory, study), folder / "run", model="simplecnnmini", split="frame",
               jitter=0.0, epochs=8, seed=0, device="cpu", progress=False)
-        _TRAINED[key] = root / "run"
-    return _TRAINED[key]
+
+    return built_once(tmp_path_factory, f"simplecnnmini-{_name(study)}", fit) / "run"
 
 
 def trained_tipnet(tmp_path_factory, study: Path) -> Path:
     """TipNet as ``train`` makes it by default (both cameras, the servo history, GRU, orientation),
-    trained on the tiny study once per process (about 20 s on one core). The frame split, as for ``trained_run``: each of the three
+    trained on the study once per test session (about 20 s on one core). The frame split, as for ``trained_run``: each of the three
     takes is another simulated finger build, and a model that saw one build cannot be asked to
     track another after a few seconds of training; the test frames' labels are never trained on."""
-    key = (str(study), "tipnet")
-    if key not in _TRAINED:
-        from tipsense.learn.train import train
+    from tipsense.learn.train import train
 
-        root = tmp_path_factory.mktemp("trained_tipnet")
-        train(prepared_dataset(tmp_path_factory, study), root / "run", model="tipnet", split="frame",
+    def fit(folder: Path) -> None:
+        train(prepared_dataset(tmp_path_factory, study), folder / "run", model="tipnet", split="frame",
               epochs=TIPNET_EPOCHS, seed=0, device="cpu", progress=False)
-        _TRAINED[key] = root / "run"
-    return _TRAINED[key]
+
+    return built_once(tmp_path_factory, f"tipnet-{_name(study)}", fit) / "run"
 
 
 # ------------------------------------------------------------------------------------ TipNet

@@ -41,7 +41,8 @@ def test_run_folder_contents(run4, ds_path):
     info = json.loads((ds_path / "meta" / "info.json").read_text())
     assert meta["input"]["camera"] == "cam0" and meta["input"]["width"] == 32
     assert meta["dataset"]["fingerprint"] == info["fingerprint"]
-    assert meta["config"]["jitter"] == 0.2 and meta["config"]["split"] == "trajectory"
+    assert meta["recipe"]["jitter"] == 0.2 and meta["recipe"]["split"] == "trajectory"
+    assert "config" not in meta  # the recipe is written once
     assert len(meta["normalization"]["mean"]) == 3 and meta["command"]
     m = pd.read_csv(run4 / "metrics.csv")
     assert list(m["epoch"]) == [1, 2, 3, 4]

@@ -323,7 +323,6 @@ def _fit(dataset, work: Path | None, out: Path, *, model: str, recipe: SeedRecip
         "normalization": norm,
         "targets": targets,
         "recipe": recipe_json,
-        "config": {"model": model, **recipe_json},  # the recipe under the name readers before it used
         "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "dataset": {"path": str(Path(dataset).resolve()), "fingerprint": ds.fingerprint},
         "split": {"kind": split_obj["kind"], **{p: int(len(r)) for p, r in rows.items()}},

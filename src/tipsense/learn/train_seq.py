@@ -173,7 +173,6 @@ def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, s
                     "orientation": "rotation matrix from 6D (Gram-Schmidt)" if recipe.orientation else None},
         "state": {"size": net.hidden, "temporal": recipe.temporal},
         "recipe": recipe_json,
-        "config": {"model": model, **recipe_json},  # the recipe under the name readers before it used
         "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "dataset": {"path": str(Path(dataset).resolve()), "fingerprint": seq.fingerprint},
         "split": {"kind": split_obj["kind"], **counts},

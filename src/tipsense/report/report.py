@@ -147,7 +147,7 @@ def write_report(run: str | Path, pred: pd.DataFrame, result: dict[str, Any], me
     run = Path(run)
     with atomic_dir(run / "plots", overwrite=True) as tmp:
         names = _plots(tmp, pred)
-    cfg = meta.get("config", {})
+    cfg = meta.get("recipe", meta.get("config", {}))  # "config": runs trained before the recipe
     text = [
         f"# Evaluation of `{run.name}`",
         "",
@@ -157,7 +157,7 @@ def write_report(run: str | Path, pred: pd.DataFrame, result: dict[str, Any], me
         "",
         f"Training command: `{meta.get('command', '?')}`",
         "",
-        f"Config: `{json.dumps(cfg)}`",
+        f"Recipe: `{json.dumps(cfg)}`",
         "",
         metrics_table(result),
         "",
