@@ -165,9 +165,10 @@ def _pairs(cam: CameraMotion, grid: np.ndarray, mocap_t: np.ndarray, tip: np.nda
     usable = np.ones(t.size - 1, dtype=bool) if cam.usable is None else np.asarray(cam.usable, dtype=bool)
     change = np.asarray(cam.change, dtype=np.float64)
     change = change[:, None] if change.ndim == 1 else change
-    a = centre[:-1][None, :] - grid[:, None]  # (grid, pairs) mocap times of each pair's first exposure
-    b = centre[1:][None, :] - grid[:, None]
-    d = np.linalg.norm(_kernel_positions(mocap_t, tip, b) - _kernel_positions(mocap_t, tip, a), axis=-1)
+    # the tip at each exposure's middle on the mocap clock, per candidate offset (grid, frames): a
+    # pair's second frame is the next pair's first, so each is read once
+    at = _kernel_positions(mocap_t, tip, centre[None, :] - grid[:, None])
+    d = np.linalg.norm(at[:, 1:] - at[:, :-1], axis=-1)
     ok = usable & np.all(np.isfinite(change), axis=1) & np.all(np.isfinite(d), axis=0)
     return change[ok], d[:, ok], 0.5 * (centre[:-1] + centre[1:])[ok]
 
