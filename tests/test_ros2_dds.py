@@ -102,8 +102,14 @@ def test_joint_states_from_another_process_become_servo_angles(loopback_domain):
     try:
         out, err = peer.communicate("".join(json.dumps(x) + "\n" for x in lines), timeout=60)
         assert json.loads(out.strip().splitlines()[-1])["matched"] >= 1, err
-        deadline = time.monotonic() + 10
+        # the peer has sent everything: wait for the last samples, until all are in or none came for 1 s
+        # (a best-effort sample that was dropped never comes)
+        deadline, seen, quiet_from = time.monotonic() + 10, -1, time.monotonic()
         while servo.received + servo.bad < len(lines) and time.monotonic() < deadline:
+            if servo.received + servo.bad != seen:
+                seen, quiet_from = servo.received + servo.bad, time.monotonic()
+            elif time.monotonic() - quiet_from > 1.0:
+                break
             time.sleep(0.05)
         t, deg = servo.samples()
         # The reader is best effort, as ROS 2's sensor readers are (a best-effort publisher matches no
