@@ -94,8 +94,11 @@ def run_forked(args: list[str], env: dict[str, str], threads: int) -> subprocess
                 os.environ.clear()
                 os.environ.update(env)
                 import torch
+                from threadpoolctl import threadpool_limits
 
-                torch.set_num_threads(threads)  # the environment's thread counts were read at import
+                # the environment's thread counts were read when this process imported them
+                torch.set_num_threads(threads)
+                threadpool_limits(threads)
                 from tipsense.cli import app
 
                 app(args=args, prog_name="tipsense")

@@ -172,3 +172,23 @@ def test_rolling_shutter_bands_the_lamps_flicker_across_the_rows_and_the_flash_l
     assert np.nanmax(ratio) - np.nanmin(ratio) > 0.2
     top, bottom = slice(0, h // 4), slice(h - h // 4, h)
     assert lit[top].mean() > 200 and lit[bottom].mean() > 200  # the flash lights the whole frame
+
+
+def test_a_small_pictures_coarser_mesh_sees_what_the_full_size_mesh_sees():
+    """A 96x72 picture is drawn from a coarser mesh than a 480x360 one; each of its pixels must still
+    see the point of the tube that the same ray sees in the full-size picture (pixel (r, c) at 96 px
+    is pixel (5r + 2, 5c + 2) at 480 px), to well under one of its own pixels."""
+    strains = _strains(kx=0.9 / BUILD.length_mm, ky=0.3 / BUILD.length_mm, kz=0.1 / BUILD.length_mm)
+    shapes = still_shapes(strains, 30.0, BUILD, "cam0")
+    with CameraRenderer(BUILD, "cam0", (96, 72), LOOK) as small, CameraRenderer(BUILD, "cam0", (480, 360), LOOK) as full:
+        coarse, fine = small.fields(shapes), full.fields(shapes)
+    fine_s, fine_base = fine["s"][2::5, 2::5], fine["base"][2::5, 2::5]
+    assert np.mean(coarse["base"] != fine_base) < 0.01
+    wall = ~coarse["base"] & ~fine_base
+    # mm of s from one small pixel to the next, where the wall is seen: the error in those pixels
+    g_r, g_c = np.gradient(np.where(fine_base, np.nan, fine_s))
+    per_px = np.hypot(g_r, g_c)
+    ok = wall & np.isfinite(per_px) & (per_px > 0)
+    err_px = np.abs(coarse["s"] - fine_s)[ok] / per_px[ok]
+    assert ok.sum() > 3000
+    assert np.percentile(err_px, 90) < 0.5, np.percentile(err_px, 90)

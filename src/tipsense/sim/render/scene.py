@@ -45,7 +45,7 @@ def wall_rows(length_mm: float, r_in: float, width: int = FULL_WIDTH) -> np.ndar
     spans a wide angle, so that the camera's fish-eye projection of each triangle stays close to a
     straight-edged one; rows span as many pixels at any picture ``width`` as at FULL_WIDTH."""
     coarse = max(1.0, FULL_WIDTH / width)
-    step, longest = ANGLE_STEP_RAD * coarse, min(MAX_ROW_MM * coarse, max(MAX_ROW_MM, MAX_COARSE_ROW_MM))
+    step, longest = ANGLE_STEP_RAD * coarse, min(MAX_ROW_MM * coarse, MAX_COARSE_ROW_MM)
     rows, s = [length_mm], length_mm
     while s > 0:
         d = length_mm - s
