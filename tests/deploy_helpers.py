@@ -3,7 +3,7 @@ statistics measured on the frames) and H.264 clips of moving-target frames writt
 
 from __future__ import annotations
 
-import os
+import hashlib
 from fractions import Fraction
 from pathlib import Path
 
@@ -79,8 +79,9 @@ def make_model_folder(
 
 
 def _name(study: Path) -> str:
-    """A folder name for what is made from ``study`` (the tiny study, or another a test made)."""
-    return "-".join(study.parts[-3:]).replace(os.sep, "-")
+    """A folder name for what is made from ``study``: the same for every worker that passes the same
+    folder (the shared tiny study), another for any other folder."""
+    return f"{study.name}-{hashlib.sha1(str(study.resolve()).encode()).hexdigest()[:12]}"
 
 
 def prepared_dataset(tmp_path_factory, study: Path) -> Path:
