@@ -425,5 +425,5 @@ def describe_flash(cams: dict[str, CameraFlash], mocap: MocapFlash | None) -> st
                      f"({mocap.first_tracked_s - mocap.start_s:.3f} s, {mocap.run[1] - mocap.run[0]} samples, "
                      + (f"{mocap.ratio:.1f}x the next longest run)" if np.isfinite(mocap.ratio) else "the only run)"))
     else:
-        parts.append("mocap: no blackout found")
+        parts.append("mocap: no one blackout to take for the flash")  # none, or several alike (said before)
     return "; ".join(parts)
