@@ -6,9 +6,9 @@ SimpleCNN with the seed's full recipe (trajectory split, input normalisation, Co
 marker) must have a test MSE (summed over axes) at least 10x lower than the `mean` baseline, as the
 geometric mean over two trajectory splits, and at least 5x lower on each; lower than `mean` on every
 axis, and a lower Euclidean error than `werner`; the frame split's test error must be lower than
-the trajectory split's (after 2 epochs against 5). Two splits, because a split has
-two test takes and which two can move the ratio 2-3x (24x and 23x on this study today; 8.3x and 22x on
-an earlier twin).
+the trajectory split's (after 2 epochs against 5). Two splits, because a split has two test
+takes and which two can move the ratio 2-3x (24x and 19x on this study today, TipNet 20x; 8.3x and
+22x on an earlier twin).
 
 Sized for the CI's 2 CPU cores: many short takes at a small camera size and a 64x64 network input
 (the same comparison at 224x224 is `tipsense reproduce`, whose table the report quotes).
