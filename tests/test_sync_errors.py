@@ -91,6 +91,22 @@ def test_two_blackouts_of_one_length_are_ambiguous():
     assert e.line == header_line(60)
 
 
+def test_the_cameras_flash_length_tells_the_flash_from_an_occlusion_as_long():
+    """Two runs too alike in length (30 and 25 samples): the one as long as the cameras saw the flash
+    is the flash when only one is; when neither or both are, it stays a refusal."""
+    tip = np.zeros(900, bool)
+    tip[60:90] = True  # 0.5 s: the flash
+    tip[300:325] = True  # 0.42 s: an occlusion
+    t = np.arange(tip.size) / RATE
+    found = sync.find_mocap_flash(t, tip, None, where="rig/take.csv", flash_s=(0.48, 0.53))
+    assert found.run == (60, 90) and found.ratio == float("inf")
+    found = sync.find_mocap_flash(t, tip, None, where="rig/take.csv", flash_s=(0.40, 0.43))
+    assert found.run == (300, 325)  # the shorter run, because it is the one that lasts as long
+    for flash_s in ((0.8, 0.9), (0.40, 0.53)):  # neither lasts as long, or both do
+        with pytest.raises(InputError, match="ambiguous sync flash: two tracking blackouts"):
+            sync.find_mocap_flash(t, tip, None, where="rig/take.csv", flash_s=flash_s)
+
+
 def test_a_blackout_that_lasts_to_the_end_of_the_take():
     tip = np.zeros(300, bool)
     tip[200:] = True

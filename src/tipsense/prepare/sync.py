@@ -231,6 +231,17 @@ def runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
+def _lasts_as_long(run: tuple[int, int], t: np.ndarray, flash_s: tuple[float, float]) -> bool:
+    """Whether a run of untracked samples can have lasted as long as the cameras saw the flash: the
+    dark time lies between its first and last untracked samples and the tracked ones around them,
+    give or take one sample for the mocap cameras' own exposure."""
+    a, b = run
+    step = float(np.median(np.diff(t)))
+    shortest = float(t[b - 1] - t[a]) - step
+    longest = (float(t[b]) if b < t.size else np.inf) - (float(t[a - 1]) if a > 0 else -np.inf) + step
+    return shortest <= flash_s[1] and longest >= flash_s[0]
+
+
 def find_mocap_flash(
     t: np.ndarray,
     tip_untracked: np.ndarray,
@@ -239,12 +250,17 @@ def find_mocap_flash(
     where: str,
     line_of=None,
     min_ratio: float = MIN_BLACKOUT_RATIO,
+    flash_s: tuple[float, float] | None = None,
 ) -> MocapFlash:
     """The end of the tracking blackout: the longest run of untracked tip samples near the start.
 
     The flood light blinds the cameras of the mocap system, so every body drops out together;
     when the base is present its blackout confirms the tip's and, if it comes back earlier, it
     tightens the end (a body can stay lost a sample longer by chance, never come back early).
+    ``flash_s``: how long the cameras saw the flash (shortest, longest, s). Where two runs are too
+    alike in length to tell apart at the default bar (an occlusion nearly as long as the flash), the
+    one that lasts as long as the flash is taken if it is the only one; its ``ratio`` is then
+    against the other runs that last as long (none: infinite).
     """
     t = np.asarray(t, dtype=np.float64)
     duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
@@ -265,6 +281,13 @@ def find_mocap_flash(
         )
     second = int(lengths[order[1]]) if lengths.size > 1 else 0
     ratio = (b - a) / second if second else float("inf")
+    # at the default bar or below only: a user who raises it asks for a blackout that stands out by
+    # its length alone (--min-sync-confidence)
+    if ratio < min_ratio <= MIN_BLACKOUT_RATIO and flash_s is not None:
+        fits = [k for k in order if _lasts_as_long(runs[k], t, flash_s)]
+        if len(fits) == 1 and (runs[fits[0]][1] - runs[fits[0]][0]) / rate >= MIN_BLACKOUT_S:
+            a, b = runs[fits[0]]
+            ratio = float("inf")
     if ratio < min_ratio:
         a2 = runs[order[1]][0]
         raise InputError(
