@@ -260,7 +260,7 @@ def find_mocap_flash(
     ``flash_s``: how long the cameras saw the flash (shortest, longest, s). Where two runs are too
     alike in length to tell apart at the default bar (an occlusion nearly as long as the flash), the
     one that lasts as long as the flash is taken if it is the only one; its ``ratio`` is then
-    against the other runs that last as long (none: infinite).
+    infinite (no other run could be the flash).
     """
     t = np.asarray(t, dtype=np.float64)
     duration = float(t[-1] - t[0]) if t.size > 1 else 0.0
