@@ -231,17 +231,6 @@ def runs_of(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
 
 
-def _lasts_as_long(run: tuple[int, int], t: np.ndarray, flash_s: tuple[float, float]) -> bool:
-    """Whether a run of untracked samples can have lasted as long as the cameras saw the flash: the
-    dark time lies between its first and last untracked samples and the tracked ones around them,
-    give or take one sample for the mocap cameras' own exposure."""
-    a, b = run
-    step = float(np.median(np.diff(t)))
-    shortest = float(t[b - 1] - t[a]) - step
-    longest = (float(t[b]) if b < t.size else np.inf) - (float(t[a - 1]) if a > 0 else -np.inf) + step
-    return shortest <= flash_s[1] and longest >= flash_s[0]
-
-
 def find_mocap_flash(
     t: np.ndarray,
     tip_untracked: np.ndarray,
@@ -284,7 +273,7 @@ def find_mocap_flash(
     # at the default bar or below only: a user who raises it asks for a blackout that stands out by
     # its length alone (--min-sync-confidence)
     if ratio < min_ratio <= MIN_BLACKOUT_RATIO and flash_s is not None:
-        fits = [k for k in order if _lasts_as_long(runs[k], t, flash_s)]
+        fits = [k for k in order if lengths_agree(flash_s, _run_length(runs[k], t), 1.0 / rate)]
         if len(fits) == 1 and (runs[fits[0]][1] - runs[fits[0]][0]) / rate >= MIN_BLACKOUT_S:
             a, b = runs[fits[0]]
             ratio = float("inf")
@@ -385,6 +374,38 @@ def mocap_flash_span(m: MocapFlash) -> tuple[tuple[float, float], tuple[float, f
     return (m.last_tracked_before_s, m.start_s), (m.last_untracked_s, m.first_tracked_s)
 
 
+def _length(on: tuple[float, float], off: tuple[float, float]) -> tuple[float, float]:
+    """The shortest and longest a light can have lasted that went on in ``on`` and off in ``off``."""
+    return off[0] - on[1], off[1] - on[0]
+
+
+def _run_length(run: tuple[int, int], t: np.ndarray) -> tuple[float, float]:
+    """How long a run [a, b) of untracked samples can have lasted, as ``mocap_flash_span`` bounds a blackout."""
+    a, b = run
+    before = float(t[a - 1]) if a > 0 else -np.inf
+    after = float(t[b]) if b < t.size else np.inf
+    return _length((before, float(t[a])), (float(t[b - 1]), after))
+
+
+def camera_flash_length(cams: list[CameraFlash]) -> tuple[float, float] | None:
+    """How long the cameras saw the flash (shortest, longest, s), from the edges every camera allows
+    (or, where they share none, the tightest of each); None when its start is unknown."""
+    span = camera_flash_span(cams)
+    if span is None:
+        on = (max(f.on_lo_s for f in cams), min(f.on_hi_s for f in cams))
+        off = (max(f.off_lo_s for f in cams), min(f.off_hi_s for f in cams))
+    else:
+        on, off = span
+    return _length(on, off) if np.all(np.isfinite(on)) else None
+
+
+def lengths_agree(camera: tuple[float, float], mocap: tuple[float, float], mocap_period_s: float) -> bool:
+    """Whether the cameras' flash and a mocap blackout can be one light, by their lengths. A body can
+    be lost a sample early or late by chance: two samples and timestamp jitter are allowed."""
+    tol = 2.0 * mocap_period_s + 0.005
+    return not (camera[0] > mocap[1] + tol or mocap[0] > camera[1] + tol)
+
+
 def flash_disagreements(
     cams: dict[str, CameraFlash],
     mocap: MocapFlash,
@@ -407,17 +428,14 @@ def flash_disagreements(
                         + ", ".join(f"{c} {f.off_s:.3f} s" for c, f in cams.items()) + ")")
     span = camera_flash_span(flashes)
     if span is None:
-        (on_lo, on_hi) = (max(f.on_lo_s for f in flashes), min(f.on_hi_s for f in flashes))
-        (off_lo, off_hi) = (max(f.off_lo_s for f in flashes), min(f.off_hi_s for f in flashes))
+        on_hi, off_lo = min(f.on_hi_s for f in flashes), max(f.off_lo_s for f in flashes)
     else:
-        (on_lo, on_hi), (off_lo, off_hi) = span
-    (m_on_lo, m_on_hi), (m_off_lo, m_off_hi) = mocap_flash_span(mocap)
-    if np.all(np.isfinite([on_lo, on_hi, m_on_lo])):
-        cam_len = (off_lo - on_hi, off_hi - on_lo)
-        m_len = (m_off_lo - m_on_hi, m_off_hi - m_on_lo)
-        # A body can be lost a sample early or late by chance; allow two samples and timestamp jitter.
-        tol = 2.0 * mocap_period_s + 0.005
-        if cam_len[0] > m_len[1] + tol or m_len[0] > cam_len[1] + tol:
+        (_, on_hi), (off_lo, _) = span
+    m_on, m_off = mocap_flash_span(mocap)
+    cam_len = camera_flash_length(flashes)
+    if cam_len is not None and np.isfinite(m_on[0]):
+        m_len = _length(m_on, m_off)
+        if not lengths_agree(cam_len, m_len, mocap_period_s):
             problems.append(f"the cameras' flash lasts {_mid(cam_len):.3f} s but the mocap blackout {_mid(m_len):.3f} s")
     for what, start, (lo, hi) in (("the cameras' flash starts {} % into the video", on_hi if np.isfinite(on_hi) else off_lo, video_span_s),
                                   ("the mocap blackout starts {} % into the mocap take", mocap.start_s, mocap_span_s)):

@@ -43,8 +43,7 @@ def sync_session(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarra
             errors.append(e)
     # how long the cameras saw the flash (from their edges' bounds): tells the flash's blackout from
     # an occlusion of similar length
-    flash_s = None if errors or not cam_flash else (
-        min(f.off_lo_s - f.on_hi_s for f in cam_flash.values()), max(f.off_hi_s - f.on_lo_s for f in cam_flash.values()))
+    flash_s = None if errors or not cam_flash else sync.camera_flash_length(list(cam_flash.values()))
     try:
         mocap_flash = sync.find_mocap_flash(t_m, tip_untracked, base_untracked, where=mfile,
                                             min_ratio=sync.ratio_for_confidence(min_confidence), flash_s=flash_s)
