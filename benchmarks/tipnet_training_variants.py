@@ -33,6 +33,8 @@ from tipsense.learn.train import train
 SOFTARGMAX_TRUNK = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "max_pools": None, "spatial": "softargmax"}
 POOLED_CONV5 = {"stem": "conv", "widths": [8, 16, 32], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
 WIDE = {"widths": [16, 32, 64]}  # twice the default's channels
+# the seed's SimpleCNN trunk at 120x90: a 5x5 stride-2 stem, 16/32/64 channels, a 2x2 max after each
+SEEDLIKE = {"stem": "conv", "widths": [16, 32, 64], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
 
 # name -> the TipNetRecipe fields it replaces (arch: TipNet options over the default's)
 VARIANTS: dict[str, dict] = {
@@ -69,6 +71,7 @@ VARIANTS: dict[str, dict] = {
     # the image path's capacity: twice the channels (4x the multiply-adds), with two cameras or one
     "wide": {"arch": WIDE},
     "one-camera-wide": {"cameras": ("cam0",), "arch": WIDE},
+    "seedlike": {"arch": SEEDLIKE},
     # the last map read at 15x11 (no max after the last layer), as SimpleCNN reads its 14x14
     "map-15x11": {"arch": {"max_pools": [1, 2, 1]}},
 }

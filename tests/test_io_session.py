@@ -46,7 +46,8 @@ def test_session_json(folder):
     shutil.move(folder / "mocap.csv", folder / "take.csv")
     cfg = {
         "schema": "tipsense.session/1",
-        "cameras": {"cam0": "cam0.mp4", "cam1": {"video": "left.h264", "pts": "left.txt", "exposure_s": 0.02}},
+        "cameras": {"cam0": "cam0.mp4", "cam1": {"video": "left.h264", "pts": "left.txt", "exposure_s": 0.02,
+                                                           "readout_s": 0.023}},
         "mocap": {"file": "take.csv", "tip": "Cue Stick", "base_pose": {"p": [0, 0, 0], "q": [0, 0, 0, 1]}},
         "finger": {"build": "A", "marker": False},
         "notes": "hello",
@@ -54,6 +55,7 @@ def test_session_json(folder):
     (folder / "session.json").write_text(json.dumps(cfg))
     s = load_session(folder)
     assert s.cameras["cam1"].pts == folder / "left.txt" and s.cameras["cam1"].exposure_s == 0.02
+    assert s.cameras["cam1"].readout_s == 0.023 and s.cameras["cam0"].readout_s == 0.0  # absent: all rows at once
     assert s.mocap_file == folder / "take.csv" and s.tip == "Cue Stick" and s.base == "base"
     assert s.base_pose == {"p": [0, 0, 0], "q": [0, 0, 0, 1]}
     assert s.finger == {"build": "A", "marker": False} and s.notes == "hello"
@@ -129,6 +131,8 @@ def test_units_condition_recorded_absent(folder):
     ({"cameras": {"cam0": {"video": "cam0.mp4", "exposure_s": -1}}},
      "key cameras.cam0.exposure_s: expected a positive number of seconds, got -1"),
     ({"cameras": {"cam0": {"video": "cam0.mp4", "exposure_s": True}}}, "key cameras.cam0.exposure_s"),
+    ({"cameras": {"cam0": {"video": "cam0.mp4", "readout_s": -0.01}}},
+     "key cameras.cam0.readout_s: expected a number of seconds, 0 or more, got -0.01"),
     ({"servo": 1}, "key servo: expected a file name or null, got 1"),
     ({"notes": None}, "key notes: expected a string, got null"),
     ({"condition": ""}, 'key condition: expected a non-empty string, got ""'),

@@ -12,16 +12,19 @@ from tipsense.prepare import clean, refine, sync
 FPS = 30.0
 
 
-def _camera_stream(t_on, t_off, *, n=120, exposure=1 / FPS, flash_gain=3.0, seed=0, shape=(30, 40)):
+def _camera_stream(t_on, t_off, *, n=120, exposure=1 / FPS, flash_gain=3.0, seed=0, shape=(30, 40), readout=0.0):
     """Frames of a textured scene as a camera encodes them (gamma 2.2, clipping at 255); the
-    flash adds light while it is on, enough to saturate many pixels but not all."""
+    flash adds light while it is on, enough to saturate many pixels but not all. ``readout``: a
+    rolling shutter's delay from the first row's exposure to the last's."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) / FPS + 0.0123
     scene = rng.uniform(0.01, 0.12, size=shape)  # linear light, 1.0 = clipping
     flash = scene * flash_gain + 0.02
     thumbs = np.empty((n, *shape), dtype=np.float32)
+    row_delay = readout * np.arange(shape[0])[:, None] / shape[0]
     for i, ti in enumerate(t):
-        lit = np.clip((min(ti + exposure, t_off) - max(ti, t_on)) / exposure, 0, 1)
+        start = ti + row_delay
+        lit = np.clip((np.minimum(start + exposure, t_off) - np.maximum(start, t_on)) / exposure, 0, 1)
         img = 255 * np.clip(scene + lit * flash, 0, 1) ** (1 / 2.2) + rng.normal(0, 0.5, size=shape)
         thumbs[i] = np.clip(img, 0, 255)
     return t, thumbs.mean(axis=(1, 2)), thumbs
@@ -34,6 +37,21 @@ def test_camera_flash_end_found_below_one_frame_period(t_off):
     assert abs(f.off_s - t_off) < 0.002  # 1/16 of a frame period
     assert f.on_s <= 0.6 < f.on_s + 1 / FPS  # the first frame that saw the light
     assert f.drop_ratio > 10
+
+
+@pytest.mark.parametrize("t_off", [1.5123 + 0.1 / FPS, 1.5123 + 0.5 / FPS, 1.5123 + 0.9 / FPS])
+def test_rolling_shutter_flash_end_found_from_its_bands(t_off):
+    # The Pi camera's 23 ms readout with a 20 ms exposure: the flash goes off row by row over two
+    # or three frames. Read as one exposure per frame the edge lands up to half a readout off;
+    # read band by band, each band's rows at their own delay, within the global shutter's bar.
+    readout, exposure = 0.023, 0.020
+    t, levels, thumbs = _camera_stream(0.6, t_off, exposure=exposure, readout=readout)
+    f = sync.find_camera_flash(levels, t, thumbs, exposure, where="cam0.mp4", readout_s=readout)
+    assert abs(f.off_s - t_off) < 0.002
+    assert f.off_lo_s <= t_off <= f.off_hi_s
+    assert f.on_lo_s <= 0.6 <= f.on_hi_s
+    blind = sync.find_camera_flash(levels, t, thumbs, exposure, where="cam0.mp4")
+    assert abs(blind.off_s - t_off) > abs(f.off_s - t_off)
 
 
 def test_short_exposure_edge_between_frames_gives_midpoint():

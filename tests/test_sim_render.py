@@ -148,7 +148,7 @@ def test_rolling_shutter_draws_late_rows_from_the_later_shape_and_motion_blurs_t
     np.testing.assert_allclose(ren.render(still).astype(int), ren.render(still_shapes(_strains(), 0.0, BUILD, "cam0")), atol=1)
 
 
-def test_rolling_shutter_bands_the_lamps_flicker_across_the_rows_and_the_flash_lights_the_frame(cameras):
+def test_rolling_shutter_bands_the_lamps_flicker_and_the_flash_across_the_rows(cameras):
     from tipsense.sim.render.exposure import take_shapes as shapes_of
 
     exposure = 0.004  # short: a 100 Hz flicker is not averaged away
@@ -161,6 +161,8 @@ def test_rolling_shutter_bands_the_lamps_flicker_across_the_rows_and_the_flash_l
         banded = ren.render(frame, at=1.0).astype(float).mean(2)
         flat = ren.render(frame).astype(float).mean(2)  # one flicker factor for the whole frame
         lit = ren.render(frame, at=1.0, flash_on_off=(0.5, 5.0)).astype(float).mean(2)
+        # the flash goes off half way through the readout: the rows read before still saw it
+        going = ren.render(frame, at=1.0, flash_on_off=(0.5, 1.0 + 0.5 * READOUT_S)).astype(float).mean(2)
     w = 2 * np.pi * 100.0  # lamps flicker at twice the mains frequency
     rows = np.arange(h)
     t0 = READOUT_S * (rows + 0.5) / h
@@ -172,6 +174,7 @@ def test_rolling_shutter_bands_the_lamps_flicker_across_the_rows_and_the_flash_l
     assert np.nanmax(ratio) - np.nanmin(ratio) > 0.2
     top, bottom = slice(0, h // 4), slice(h - h // 4, h)
     assert lit[top].mean() > 200 and lit[bottom].mean() > 200  # the flash lights the whole frame
+    assert going[top].mean() > 200 and going[bottom].mean() < 0.5 * lit[bottom].mean()
 
 
 def test_a_small_pictures_coarser_mesh_sees_what_the_full_size_mesh_sees():

@@ -23,6 +23,9 @@ class CameraSource:
     video: Path  # the video file, or the rosbag2 folder holding ``topic``
     pts: Path | None = None
     exposure_s: float | None = None  # None: one frame period (docs/formats.md)
+    # A rolling shutter's first row to last (s): row r of H starts its exposure readout_s * r / H
+    # after the frame's timestamp; 0: every row at once (a global shutter, or not known)
+    readout_s: float = 0.0
     topic: str | None = None  # the image topic, for a camera recorded in a rosbag2
 
 
@@ -96,6 +99,7 @@ _CAMERA_KEYS = {
     "video": _NONEMPTY,
     "pts": _NONEMPTY,
     "exposure_s": (lambda v: _is_number(v) and math.isfinite(v) and v > 0, "a positive number of seconds"),
+    "readout_s": (lambda v: _is_number(v) and math.isfinite(v) and v >= 0, "a number of seconds, 0 or more"),
 }
 _FINGER_KEYS = {"build": _STRING, "marker": (lambda v: isinstance(v, bool), "true or false")}
 
@@ -150,7 +154,8 @@ def _camera(folder: Path, sj: Path, name: str, spec) -> CameraSource:
         raise InputError(video, f"camera {name}: video file not found (named in {sj.name})")
     if pts is not None and not pts.is_file():
         raise InputError(pts, f"camera {name}: pts file not found")
-    return CameraSource(video=video, pts=pts, exposure_s=None if exp is None else float(exp))
+    return CameraSource(video=video, pts=pts, exposure_s=None if exp is None else float(exp),
+                        readout_s=float(spec.get("readout_s", 0.0)))
 
 
 def _valid_base_pose(pose) -> bool:

@@ -135,7 +135,7 @@ def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, s
     net.set_statistics(**stats)
     if resume:
         net.load_state_dict(model_state)
-    net.to(device)
+    net.to(device).channels_last()
     optimizer = torch.optim.Adam(net.parameters(), lr=recipe.lr)
     if resume:
         optimizer.load_state_dict(opt_state)

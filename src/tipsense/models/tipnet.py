@@ -166,6 +166,7 @@ class TipNet(nn.Module):
                 layers[-1].append(nn.MaxPool2d(2))
             c_in = w
         self.trunk = nn.Sequential(*layers)
+        self._channels_last = False  # see channels_last()
         width, height = input_size
         with torch.no_grad():
             h, w = self.trunk(torch.zeros(1, 1, height // self.pool, width // self.pool)).shape[-2:]
@@ -273,7 +274,17 @@ class TipNet(nn.Module):
             x = (x - self.image_mean) / self.image_std
         if self.pool > 1:
             x = F.avg_pool2d(x, self.pool)
+        if self._channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
         return self._features(self.trunk(x), mean, std, n)
+
+    def channels_last(self) -> "TipNet":
+        """Keep the trunk's maps channels-last (NHWC) from here on. On a CPU the 2x2 maxes and the
+        BatchNorms over the first layer's wide map then run about 3x faster, which is most of a
+        training step (training calls this; the weights it saves and the ONNX graph are the same)."""
+        self.trunk.to(memory_format=torch.channels_last)
+        self._channels_last = True
+        return self
 
     def _features(self, feat: torch.Tensor, mean: torch.Tensor | None, std: torch.Tensor | None, n: int) -> torch.Tensor:
         """The trunk's map (n * cameras, C, h, w) and each image's mean and spread -> (n, novelty_size)."""

@@ -323,7 +323,7 @@ def prepare_dataset(
                             "spread_deg": base_pose.spread_deg,
                         },
                     },
-                    "cameras": {c: {"frames": int(s.t.size), "fps": s.fps, "exposure_s": s.exposure_s, "width": s.width, "height": s.height} for c, s in streams.items()},
+                    "cameras": {c: {"frames": int(s.t.size), "fps": s.fps, "exposure_s": s.exposure_s, "readout_s": s.readout_s, "width": s.width, "height": s.height} for c, s in streams.items()},
                     "frames": {"total": int(sum(len(f) for f in frames)), "valid": int(sum(f["valid"].sum() for f in frames)), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
                     "finger": ls.session.finger,
                     "start_time": _recording_start(ls),  # ISO 8601 or None: the time split's order

@@ -25,6 +25,7 @@ class Stream:
     height: int
     fps: float
     exposure_s: float
+    readout_s: float = 0.0  # rolling shutter, first row to last (session.json; 0: all rows at once)
 
 
 def decode_stream(src, images, luma, start: int, expected: int, size, progress_cb, threads, reader=None) -> Stream:
@@ -69,4 +70,5 @@ def decode_stream(src, images, luma, start: int, expected: int, size, progress_c
         raise InputError(src.video, f"frame timestamps do not increase ({times[k - 1]:.6f} then {times[k]:.6f} s)", frame=k)
     period = float(np.median(dt)) if dt.size else 1.0 / 30
     exposure = float(src.exposure_s) if src.exposure_s else period
-    return Stream(camera="", t=times, levels=levels, thumbs=thumbs, small=small, cache_start=start, width=w, height=h, fps=1.0 / period, exposure_s=exposure)
+    return Stream(camera="", t=times, levels=levels, thumbs=thumbs, small=small, cache_start=start, width=w, height=h, fps=1.0 / period, exposure_s=exposure,
+                  readout_s=float(src.readout_s))

@@ -57,12 +57,14 @@ class CameraMotion:
     """One camera's motion signal: ``t`` exposure starts (host s, N frames), ``change`` the image change
     between frames k and k+1 ((N-1,) or (N-1, scales): :func:`image_change`), ``exposure_s``,
     ``usable`` which of the N-1 pairs may be used (False around the flash, or wherever the pictures
-    change for another reason)."""
+    change for another reason); ``readout_s`` a rolling shutter's delay from the first row to the
+    last (0: all rows at once)."""
 
     t: np.ndarray
     change: np.ndarray
     exposure_s: float
     usable: np.ndarray | None = None
+    readout_s: float = 0.0
 
 
 @dataclass
@@ -161,7 +163,8 @@ def _peak(grid: np.ndarray, r: np.ndarray) -> tuple[float, int]:
 def _pairs(cam: CameraMotion, grid: np.ndarray, mocap_t: np.ndarray, tip: np.ndarray):
     """(image change, tip displacement (grid, pairs), pair midpoints) of the pairs usable at every offset."""
     t = np.asarray(cam.t, dtype=np.float64)
-    centre = t + 0.5 * cam.exposure_s  # an exposure shows the scene at about its middle
+    # an exposure shows the scene at about its middle, and a rolling shutter's picture at its middle row's
+    centre = t + 0.5 * (cam.exposure_s + cam.readout_s)
     usable = np.ones(t.size - 1, dtype=bool) if cam.usable is None else np.asarray(cam.usable, dtype=bool)
     change = np.asarray(cam.change, dtype=np.float64)
     change = change[:, None] if change.ndim == 1 else change

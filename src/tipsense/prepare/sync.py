@@ -101,12 +101,18 @@ def lit_fraction(thumb: np.ndarray, bright: np.ndarray, dark: np.ndarray) -> flo
     return float(np.clip(np.dot(p[use] - d[use], db) / np.dot(db, db), 0.0, 1.0))
 
 
-def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
-    """The falling-edge time that best explains the lit fractions of the frames around it.
+# Under a rolling shutter each band of rows has its own exposure window, so the lit fraction is
+# read per band: this many bands from the top row to the bottom.
+ROLLING_BANDS = 8
 
-    A frame exposed over [t, t+E] sees the light for clip((t_off - t)/E, 0, 1) of its exposure.
-    We search on a fine grid; where the fit is flat (the edge fell between two exposures) we take
-    the middle of the flat stretch.
+
+def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
+    """The falling-edge time that best explains the lit fractions of the exposures around it.
+
+    An exposure over [t, t+E] sees the light for clip((t_off - t)/E, 0, 1) of its length (``t``:
+    one start per fraction, a band's own under a rolling shutter). We search on a fine grid;
+    where the fit is flat (the edge fell between two exposures) we take the middle of the flat
+    stretch.
     """
     lo, hi = float(t.min()) - exposure_s, float(t.max()) + 2 * exposure_s
     grid = np.linspace(lo, hi, 4001)
@@ -114,6 +120,22 @@ def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
     err = np.sum((pred - frac[None, :]) ** 2, axis=1)
     best = np.flatnonzero(err <= err.min() + 1e-3)  # flat within read-out noise
     return float(0.5 * (grid[best[0]] + grid[best[-1]]))
+
+
+def _band_fractions(thumbs, frames, t, bright, dark, readout_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each band of rows' exposure start and lit fraction in ``frames``: under a rolling shutter a
+    band whose rows start d = readout x (its middle row / rows) after the frame's timestamp
+    saw the flash over its own window. Bands too dark or clipped to read are left out."""
+    rows = thumbs.shape[1]
+    edges = np.linspace(0, rows, ROLLING_BANDS + 1).round().astype(int)
+    starts, seen = [], []
+    for k in frames:
+        for r0, r1 in zip(edges[:-1], edges[1:]):
+            f = lit_fraction(thumbs[k][r0:r1], bright[r0:r1], dark[r0:r1])
+            if f is not None:
+                starts.append(float(t[k]) + readout_s * 0.5 * (r0 + r1) / rows)
+                seen.append(f)
+    return np.array(starts), np.array(seen)
 
 
 def find_camera_flash(
@@ -124,11 +146,13 @@ def find_camera_flash(
     *,
     where: str,
     min_ratio: float = MIN_DROP_RATIO,
+    readout_s: float = 0.0,
 ) -> CameraFlash:
     """Find the flash end (largest drop in mean intensity) and the lit frames in one camera stream.
 
     ``levels`` is the mean intensity per frame, ``t`` each frame's exposure start (host s),
-    ``thumbs`` small grey images of real pixels (no averaging, so clipping stays visible).
+    ``thumbs`` small grey images of real pixels (no averaging, so clipping stays visible),
+    ``readout_s`` a rolling shutter's delay from the first row's exposure to the last's (0: all at once).
     Returns the edge as an interval that surely holds it, and a best estimate inside it: below a
     frame period when the partly lit frame can be read linearly, else the middle of that frame's
     exposure (a saturated read-out only says the light went off while it was exposed).
@@ -194,7 +218,12 @@ def find_camera_flash(
     frac = [lit_fraction(thumbs[k], bright, dark) for k in cand]
     if all(f is not None for f in frac):
         fractions = {int(k): float(f) for k, f in zip(cand, frac)}
-        off = _fit_edge(t[cand], np.array(frac), exposure_s)
+        starts, seen = t[cand], np.array(frac)
+        if readout_s > 0:
+            bands = _band_fractions(thumbs, cand, t, bright, dark, readout_s)
+            # no band readable on its own: the frame's fraction, dated at its middle row
+            starts, seen = bands if bands[0].size else (starts + 0.5 * readout_s, seen)
+        off = _fit_edge(starts, seen, exposure_s)
         # The gamma model of the read-out may be off; keep a margin of a tenth of the exposure.
         lo, hi = off - 0.1 * exposure_s, off + 0.1 * exposure_s
         method = "partial-frame"
@@ -202,18 +231,18 @@ def find_camera_flash(
         # Saturated: the read-out no longer says how much of an exposure was lit, only whether it
         # saw the light at all. The last lit frame k started before the light went off, the first
         # dark one after it; a frame whose level stays clearly below the fully lit level cannot
-        # have been lit for its whole exposure, so its end bounds the edge too.
+        # have been lit for its whole exposure (its last row's included), so its end bounds the edge too.
         k = b - 1
         lo = float(t[k])
-        hi = float(t[k + 1]) if k + 1 < n else float(t[k]) + exposure_s
+        hi = float(t[k + 1]) if k + 1 < n else float(t[k]) + exposure_s + readout_s
         if _below_full(levels, lit, k):
-            hi = min(hi, float(t[k]) + exposure_s)
+            hi = min(hi, float(t[k]) + exposure_s + readout_s)
         off = 0.5 * (lo + hi)
         method = "frame"
-    # The rising edge the same way: the first lit frame a ended its exposure after the light came
-    # on, the frame before it ended before; a partly lit first frame started after it came on.
-    on_hi = float(t[a]) + exposure_s
-    on_lo = float(t[a - 1]) + exposure_s if a > 0 else -np.inf
+    # The rising edge the same way: the first lit frame a ended its exposure (its last row's) after
+    # the light came on, the frame before it ended before; a partly lit first frame started after it.
+    on_hi = float(t[a]) + exposure_s + readout_s
+    on_lo = float(t[a - 1]) + exposure_s + readout_s if a > 0 else -np.inf
     if _below_full(levels, lit, a):
         on_lo = max(on_lo, float(t[a]))
     on = float(t[a]) if a > 0 else float(t[0])

@@ -38,7 +38,8 @@ def sync_session(ls: LoadedSession, streams: dict[str, Stream], tip_B: np.ndarra
     for cam, st in streams.items():
         try:
             cam_flash[cam] = sync.find_camera_flash(st.levels, st.t, st.thumbs, st.exposure_s, where=str(ls.session.cameras[cam].video),
-                                                    min_ratio=sync.ratio_for_confidence(min_confidence))
+                                                    min_ratio=sync.ratio_for_confidence(min_confidence),
+                                                    readout_s=st.readout_s)
         except InputError as e:
             errors.append(e)
     # how long the cameras saw the flash (from their edges' bounds): tells the flash's blackout from
@@ -133,7 +134,8 @@ def _motion_cameras(streams: dict[str, Stream], cam_flash: dict) -> list[motion_
         f = cam_flash[cam]
         usable = ~(f.lit[:-1] | f.lit[1:])
         usable[max(0, f.drop_frame - 2) : f.drop_frame + 3] = False
-        out.append(motion_sync.CameraMotion(st.t, motion_sync.image_change(st.small), st.exposure_s, usable))
+        out.append(motion_sync.CameraMotion(st.t, motion_sync.image_change(st.small), st.exposure_s, usable,
+                                            readout_s=st.readout_s))
     return out
 
 
@@ -151,8 +153,8 @@ def _pose_image_refinement(streams: dict[str, Stream], cam_flash: dict, t_m, tip
             continue
         feats.append(refine.image_features(refine.undo_held_pixels(st.t, st.thumbs)[usable]))
         # a picture shows the finger over its exposure, which the frame's timestamp starts: date it
-        # at the exposure's middle
-        times.append(st.t[usable] + 0.5 * st.exposure_s)
+        # at the exposure's middle (its middle row's, under a rolling shutter)
+        times.append(st.t[usable] + 0.5 * (st.exposure_s + st.readout_s))
     return refine.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
 
 

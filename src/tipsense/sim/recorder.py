@@ -20,7 +20,7 @@ from .kinematics import Build, bend_history
 from .loads import Scenario, draw_scenario, simulate as simulate_load
 from .mocap import add_noise, draw_base_pose, to_booth, untracked_mask, write_motive_csv
 from .render import CameraRenderer, Look
-from .render.exposure import take_shapes
+from .render.exposure import READOUT_S, take_shapes
 from .shape import N_SEGMENTS, tip_pose_from_strains, tube_frames
 from .trajectories import SYNC_SWEEPS, servo_goal, servo_present
 
@@ -29,11 +29,10 @@ MOCAP_HZ = 60.0
 SERVO_HZ = 50.0
 DT = 0.002  # physics grid, s
 CAMERAS = ("cam0", "cam1")
-# The takes are recorded with a global shutter for now. The renderer draws the IMX219's rolling shutter
-# (render.exposure.READOUT_S, 23 ms), but prepare's sync knows no readout: with it on, its clock offset
-# came out 11-14 ms off on each take of the tests' tiny study (docs/twin.md). Set this to READOUT_S
-# once prepare models a camera's readout.
-RECORDED_READOUT_S = 0.0
+# The takes are recorded with the IMX219's rolling shutter (render.exposure.READOUT_S, 23 ms from the
+# first row to the last), and session.json says so (cameras.camN.readout_s), as a lab writes its
+# sensor mode's readout: prepare dates each picture and each band of the flash by it (docs/twin.md).
+RECORDED_READOUT_S = READOUT_S
 
 
 @dataclass
@@ -230,7 +229,8 @@ def record_session(folder: Path, plan: SessionPlan, build: Build, size, rng: np.
     # --- session description (nothing here reveals the truth)
     session = {
         "schema": "tipsense.session/1",
-        "cameras": {cam: {"video": f"{cam}.mp4", "exposure_s": plan.exposure_s[cam]} for cam in CAMERAS},
+        "cameras": {cam: {"video": f"{cam}.mp4", "exposure_s": plan.exposure_s[cam], "readout_s": RECORDED_READOUT_S}
+                    for cam in CAMERAS},
         "mocap": {"file": "mocap.csv", "tip": "tip", "base": "base"},
         "servo": "servo.csv",
         "finger": {"build": build.name, "marker": bool(look.marker)},

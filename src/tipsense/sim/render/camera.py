@@ -194,7 +194,7 @@ class CameraRenderer:
                flash_on_off: tuple[float, float] = (np.inf, np.inf)) -> np.ndarray:
         """One RGB uint8 (h, w, 3) frame of the shapes. ``at``: the frame's host time (the start of its
         first row's exposure); with it each row sees the room light's flicker (``Look``) over its own
-        exposure, and the frame the flash (``flash_on_off``, host times) over the first row's. Without
+        exposure, and the flash (``flash_on_off``, host times) too. Without
         it the whole frame takes the flicker factor ``flicker`` and the flash fraction ``flash``."""
         import moderngl
 

@@ -154,14 +154,12 @@ void main() {
     v_light = led_light(o.top, o.n) * v_vig;
     float flicker = flicker_now, flash = flash_now;
     if (timed == 1) {
-        // rolling shutter: each row sees its own part of the lamps' flicker (bands across the picture).
-        // The flash is drawn as one exposure from the frame's start sees it: prepare's flash-edge model
-        // (prepare/sync.py) knows no readout yet, and a flash drawn row by row moved its sync by up to
-        // 20 ms (docs/twin.md)
+        // rolling shutter: each row sees its own part of the lamps' flicker (bands across the picture)
+        // and of the flash (prepare reads the flash's edge band by band, prepare/sync.py)
         float t0 = readout * clamp(o.pix.y / size.y, 0.0, 1.0);
         flicker = 1.0 + flicker_amp * (sin(flicker_ph + flicker_w * (t0 + exposure)) - sin(flicker_ph + flicker_w * t0))
                   / (flicker_w * exposure);
-        flash = clamp(min(exposure, flash_span.y) - max(0.0, flash_span.x), 0.0, exposure) / exposure;
+        flash = clamp(min(t0 + exposure, flash_span.y) - max(t0, flash_span.x), 0.0, exposure) / exposure;
     }
     v_room = ambient * flicker * 0.2 + flash * 2.0;
     v_flash = flash * 0.9;
