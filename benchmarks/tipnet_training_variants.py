@@ -32,9 +32,9 @@ from tipsense.learn.train import train
 
 SOFTARGMAX_TRUNK = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "max_pools": None, "spatial": "softargmax"}
 POOLED_CONV5 = {"stem": "conv", "widths": [8, 16, 32], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
-WIDE = {"widths": [16, 32, 64]}  # twice the default's channels
-# the seed's SimpleCNN trunk at 120x90: a 5x5 stride-2 stem, 16/32/64 channels, a 2x2 max after each
-SEEDLIKE = {"stem": "conv", "widths": [16, 32, 64], "strides": [2, 1, 1], "max_pools": [2, 2, 2], "spatial": "flat"}
+# the default until 2026-12-24: a 4x4 patch stem (no max after it), 8/16/32 channels; and at 16/32/64
+PATCH4 = {"stem": "patch4", "widths": [8, 16, 32], "strides": [4, 1, 1], "max_pools": [1, 2, 2], "spatial": "flat"}
+WIDE = {**PATCH4, "widths": [16, 32, 64]}
 
 # name -> the TipNetRecipe fields it replaces (arch: TipNet options over the default's)
 VARIANTS: dict[str, dict] = {
@@ -55,7 +55,7 @@ VARIANTS: dict[str, dict] = {
     "no-servo": {"servo": False},  # the vision-only variant (`train --no-servo`)
     "servo-angle": {"arch": {"servo_history": False}},  # the present angle instead of its recent past
     "stop-on-mse": {"stop_on": "mse"},  # early stopping on the position alone
-    # the former strided trunk, and the pooled trunk behind a 5x5 stride-2 stem at 60x45 (half the speed)
+    # the former strided trunk, and the default's trunk at half its channels (8/16/32)
     "softargmax": {"arch": SOFTARGMAX_TRUNK},
     "no-servo-softargmax": {"servo": False, "arch": SOFTARGMAX_TRUNK},
     "pooled-conv5": {"arch": POOLED_CONV5},
@@ -68,12 +68,12 @@ VARIANTS: dict[str, dict] = {
     "vision-first-5": {"vision_first_epochs": 5},
     "vision-first-30": {"vision_first_epochs": 30},  # the frozen image path fitted for longer
     "expert-weight-0.5": {"expert_weight": 0.5},
-    # the image path's capacity: twice the channels (4x the multiply-adds), with two cameras or one
+    # the image path: the former patch-stem trunk, at its channels and twice them (with two cameras or one)
+    "patch4": {"arch": PATCH4},
     "wide": {"arch": WIDE},
     "one-camera-wide": {"cameras": ("cam0",), "arch": WIDE},
-    "seedlike": {"arch": SEEDLIKE},
     # the last map read at 15x11 (no max after the last layer), as SimpleCNN reads its 14x14
-    "map-15x11": {"arch": {"max_pools": [1, 2, 1]}},
+    "map-15x11": {"arch": {"max_pools": [2, 2, 1]}},
 }
 
 

@@ -110,7 +110,10 @@ def test_invalid_frames_are_those_in_long_gaps_and_the_flash(prepared, tiny_stud
                 i = j
             else:
                 i += 1
-        exposure = json.loads((tiny_study / sid / "session.json").read_text())["cameras"]["cam0"]["exposure_s"]
+        cam0 = json.loads((tiny_study / sid / "session.json").read_text())["cameras"]["cam0"]
+        # a rolling shutter's last row starts its exposure readout_s after the first: a frame saw the
+        # flash if any of its rows did
+        exposure, readout = cam0["exposure_s"], cam0.get("readout_s", 0.0)
         on, offh = truth["flash"]["on_host_s"], truth["flash"]["off_host_s"]
         d = fr[fr.trajectory == sid]
         tm = d["t"].to_numpy() - off
@@ -121,9 +124,10 @@ def test_invalid_frames_are_those_in_long_gaps_and_the_flash(prepared, tiny_stud
             ambiguous |= (np.abs(tm - a) <= err + 1e-4) | (np.abs(tm - b) <= err + 1e-4)
         expect |= (tm < t_m[0]) | (tm > t_m[-1])
         t = d["t"].to_numpy()
-        overlap = np.clip(np.minimum(t + exposure, offh) - np.maximum(t, on), 0, None) / exposure
+        rows = t[:, None] + readout * np.linspace(0.0, 1.0, 33)[None, :]
+        overlap = (np.clip(np.minimum(rows + exposure, offh) - np.maximum(rows, on), 0, None) / exposure).mean(axis=1)
         expect |= overlap > 0
-        ambiguous |= (overlap > 0) & (overlap < 0.02)  # a barely lit frame can pass for dark
+        ambiguous |= (overlap > 0) & (overlap < 0.02)  # a barely lit frame (its last rows' share) can pass for dark
         got = ~d["valid"].to_numpy()
         wrong = (got != expect) & ~ambiguous
         assert not wrong.any(), d.loc[wrong, ["camera", "frame_index", "t", "invalid_reason"]]

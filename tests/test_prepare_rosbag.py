@@ -27,7 +27,8 @@ def _bag_session(tmp_path, take, storage: str):
     rig = json.loads((take / "session.json").read_text())
     session = {"schema": "tipsense.session/1", "condition": rig.get("condition", "free"),
                "rosbag": {"path": "take_0", "topics": topics,
-                          "exposure_s": {c: v["exposure_s"] for c, v in rig["cameras"].items()}}}
+                          "exposure_s": {c: v["exposure_s"] for c, v in rig["cameras"].items()},
+                          "readout_s": {c: v["readout_s"] for c, v in rig["cameras"].items()}}}
     (folder / "session.json").write_text(json.dumps(session))
     shutil.copytree(take / "truth", folder / "truth")  # the sync never reads it; the report compares with it
     return folder, truth["mocap_to_host_s"]

@@ -111,8 +111,10 @@ def test_session_json_names_a_bag(tmp_path):
     (tmp_path / "take_0").mkdir()
     sj = tmp_path / "session.json"
     topics = {"cam0": "/cam0/image_raw/compressed", "tip": "/tip/pose", "servo": "/joint_states"}
-    bag, got, joint, exposure = rosbag_spec(sj, {"path": "take_0", "topics": topics, "servo_joint": "servo", "exposure_s": 0.01})
+    bag, got, joint, exposure, readout = rosbag_spec(sj, {"path": "take_0", "topics": topics, "servo_joint": "servo",
+                                                          "exposure_s": 0.01, "readout_s": {"cam0": 0.023}})
     assert bag == tmp_path / "take_0" and got == topics and joint == "servo" and exposure == {"cam0": 0.01}
+    assert readout == {"cam0": 0.023}
     for spec, where in ((["take_0"], "key rosbag:"), ({"topics": topics}, "key rosbag.path"),
                         ({"path": "take_0", "topics": {"cam0": "/c"}}, "key rosbag.topics.tip: missing"),
                         ({"path": "take_0", "topics": {**topics, "imu": "/imu"}}, "key rosbag.topics.imu: unknown role"),
@@ -120,6 +122,8 @@ def test_session_json_names_a_bag(tmp_path):
                         ({"path": "take_0", "topics": topics, "joint": "x"}, "key rosbag.joint: unknown"),
                         ({"path": "take_0", "topics": topics, "exposure_s": {"cam1": 0.01}}, "key rosbag.exposure_s.cam1: no such camera"),
                         ({"path": "take_0", "topics": topics, "exposure_s": -1}, "key rosbag.exposure_s: expected seconds"),
+                        ({"path": "take_0", "topics": topics, "readout_s": {"cam0": -0.02}},
+                         "key rosbag.readout_s.cam0: expected a number of seconds, 0 or more"),
                         ({"path": "elsewhere", "topics": topics}, "rosbag folder not found")):
         with pytest.raises(InputError, match=where):
             rosbag_spec(sj, spec)

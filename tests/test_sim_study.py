@@ -85,15 +85,17 @@ def test_flash_is_in_both_streams_at_the_right_times(tiny_study):
         truth = json.loads((folder / "truth" / "truth.json").read_text())
         on, off = truth["flash"]["on_host_s"], truth["flash"]["off_host_s"]
         offset = truth["mocap_to_host_s"]
-        exposure = json.loads((folder / "session.json").read_text())["cameras"]["cam0"]["exposure_s"]
+        cam0 = json.loads((folder / "session.json").read_text())["cameras"]["cam0"]
+        # a rolling shutter: the last row starts its exposure readout_s after the frame's timestamp
+        exposure, readout = cam0["exposure_s"], cam0["readout_s"]
         frames = _frame_means(folder / "cam0.mp4")
         t = np.array([f[0] for f in frames])
         m = np.array([f[1] for f in frames])
-        inside = (t >= on) & (t + exposure <= off)
+        inside = (t >= on) & (t + readout + exposure <= off)
         after = t > off + 0.1
         assert inside.sum() >= 20 and m[inside].min() > 200 and m[inside].min() > m[after].max() + 60
         drop = int(np.argmax(-np.diff(m)))  # the largest drop is at the off edge
-        assert t[drop] < off <= t[drop + 1] + exposure
+        assert t[drop] < off <= t[drop + 1] + readout + exposure
         edge = (t < off) & (t + exposure > off)
         for k in np.flatnonzero(edge):  # partly bright in proportion to the overlap
             frac = (off - t[k]) / exposure

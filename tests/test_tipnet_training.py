@@ -66,9 +66,10 @@ def test_a_new_run_records_its_whole_recipe_reads_the_servo_history_and_keeps_th
     # vision first follows the run's epochs (at most VISION_FIRST_EPOCHS) and the image path stays fixed
     assert recipe["vision_first_epochs"] == len(summary["vision_pretrain_losses"]) == 3 < VISION_FIRST_EPOCHS
     default = build_model("tipnet").options
-    assert {k: meta["arch"][k] for k in ("widths", "spatial", "max_pools", "fusion")} == \
-        {k: default[k] for k in ("widths", "spatial", "max_pools", "fusion")} == \
-        {"widths": [8, 16, 32], "spatial": "flat", "max_pools": [1, 2, 2], "fusion": "gated"}
+    shape = ("stem", "widths", "strides", "spatial", "max_pools", "fusion")
+    assert {k: meta["arch"][k] for k in shape} == {k: default[k] for k in shape} == \
+        {"stem": "conv", "widths": [16, 32, 64], "strides": [2, 1, 1], "spatial": "flat", "max_pools": [2, 2, 2],
+         "fusion": "gated"}
     assert meta["arch"]["servo_history"] is True and recipe["arch"]["servo_history"] is True
     assert meta["servo"]["history"] is True and len(meta["servo"]["std_deg"]) == SERVO_HISTORY_SIZE
     with (run / "metrics.csv").open() as f:

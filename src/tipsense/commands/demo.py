@@ -16,7 +16,7 @@ def demo(
     trajectories: int = typer.Option(10, "--trajectories", min=5, help="Simulated takes (60/20/20 split by take)."),
     seconds: float = typer.Option(12.0, "--seconds", min=4.0, help="Length of each take, s."),
     size: str = typer.Option("480x360", "--size", help="Camera resolution WIDTHxHEIGHT."),
-    epochs: int = typer.Option(20, "--epochs", min=1, help="TipNet's maximum training epochs (early stopping may end sooner)."),
+    epochs: int = typer.Option(12, "--epochs", min=1, help="TipNet's maximum training epochs (early stopping may end sooner)."),
     simplecnn_epochs: int = typer.Option(8, "--simplecnn-epochs", min=1, help="SimpleCNN's training epochs (the seed's network, for comparison)."),
     conditions: str = typer.Option("free,contact,payload,push", "--conditions", help="Scenarios mixed over the takes."),
     seed: int = typer.Option(0, "--seed", help="Random seed for the study and the training."),

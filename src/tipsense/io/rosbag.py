@@ -324,17 +324,18 @@ def read_bag_take(path: str | Path, topics: dict[str, str], *, servo_joint: str 
     return BagTake(path=path, storage=_storage(path), cameras=cams, mocap=_mocap_take(path, bodies, topics), servo=servo)
 
 
-def rosbag_spec(session_json: Path, spec) -> tuple[Path, dict[str, str], str | None, dict[str, float]]:
+def rosbag_spec(session_json: Path, spec) -> tuple[Path, dict[str, str], str | None, dict[str, float], dict[str, float]]:
     """session.json's ``"rosbag": {"path": ..., "topics": {"cam0": ..., "tip": ..., ...}, "servo_joint": ...,
-    "exposure_s": ...}`` -> (the bag folder, beside session.json unless absolute; the topics by role;
-    the servo's joint name or None; each camera's exposure in s where given: one number for every
-    camera or an object by camera). InputError naming session.json and the key that is wrong."""
+    "exposure_s": ..., "readout_s": ...}`` -> (the bag folder, beside session.json unless absolute; the
+    topics by role; the servo's joint name or None; each camera's exposure and rolling-shutter readout
+    in s where given: one number for every camera or an object by camera). InputError naming
+    session.json and the key that is wrong."""
     sj = Path(session_json)
     if not isinstance(spec, dict):
         raise InputError(sj, f'key rosbag: expected an object such as {{"path": "take_0", "topics": {{"cam0": ...}}}}, got {json.dumps(spec)}')
-    unknown = sorted(set(spec) - {"path", "topics", "servo_joint", "exposure_s"})
+    unknown = sorted(set(spec) - {"path", "topics", "servo_joint", "exposure_s", "readout_s"})
     if unknown:
-        raise InputError(sj, f"key rosbag.{unknown[0]}: unknown (rosbag takes path, topics, servo_joint and exposure_s)")
+        raise InputError(sj, f"key rosbag.{unknown[0]}: unknown (rosbag takes path, topics, servo_joint, exposure_s and readout_s)")
     path = spec.get("path")
     if not isinstance(path, str) or not path.strip():
         raise InputError(sj, f"key rosbag.path: expected the bag folder's name, got {json.dumps(path)}")
@@ -352,16 +353,21 @@ def rosbag_spec(session_json: Path, spec) -> tuple[Path, dict[str, str], str | N
     joint = spec.get("servo_joint")
     if joint is not None and (not isinstance(joint, str) or not joint.strip()):
         raise InputError(sj, f"key rosbag.servo_joint: expected a joint name, got {json.dumps(joint)}")
-    exposure = _exposures(sj, spec.get("exposure_s"), [c for c in ("cam0", "cam1") if c in topics])
+    cameras = [c for c in ("cam0", "cam1") if c in topics]
+    exposure = _seconds_by_camera(sj, "exposure_s", spec.get("exposure_s"), cameras, zero_ok=False)
+    readout = _seconds_by_camera(sj, "readout_s", spec.get("readout_s"), cameras, zero_ok=True)
     bag = Path(path) if Path(path).is_absolute() else sj.parent / path
     if not bag.is_dir():
         raise InputError(bag, f"rosbag folder not found (named in {sj.name})")
-    return bag, dict(topics), joint, exposure
+    return bag, dict(topics), joint, exposure, readout
 
 
-def _exposures(sj: Path, value, cameras: list[str]) -> dict[str, float]:
+def _seconds_by_camera(sj: Path, key: str, value, cameras: list[str], *, zero_ok: bool) -> dict[str, float]:
+    """rosbag.<key>: one number of seconds for every camera, or an object by camera."""
+    what = "a number of seconds, 0 or more" if zero_ok else "a positive number of seconds"
+
     def seconds(v) -> bool:
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and (v >= 0 if zero_ok else v > 0)
 
     if value is None:
         return {}
@@ -370,8 +376,8 @@ def _exposures(sj: Path, value, cameras: list[str]) -> dict[str, float]:
     if isinstance(value, dict):
         for cam, v in value.items():
             if cam not in cameras:
-                raise InputError(sj, f"key rosbag.exposure_s.{cam}: no such camera in rosbag.topics ({', '.join(cameras)})")
+                raise InputError(sj, f"key rosbag.{key}.{cam}: no such camera in rosbag.topics ({', '.join(cameras)})")
             if not seconds(v):
-                raise InputError(sj, f"key rosbag.exposure_s.{cam}: expected a positive number of seconds, got {json.dumps(v)}")
+                raise InputError(sj, f"key rosbag.{key}.{cam}: expected {what}, got {json.dumps(v)}")
         return {c: float(v) for c, v in value.items()}
-    raise InputError(sj, f'key rosbag.exposure_s: expected seconds or an object such as {{"cam0": 0.01}}, got {json.dumps(value)}')
+    raise InputError(sj, f'key rosbag.{key}: expected seconds or an object such as {{"cam0": 0.01}}, got {json.dumps(value)}')

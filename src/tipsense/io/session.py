@@ -276,12 +276,12 @@ def _bag_session(folder: Path, sj: Path, cfg: dict) -> Session:
         if key in cfg and not (key == "mocap" and isinstance(cfg[key], dict) and set(cfg[key]) <= {"base_pose"}):
             raise InputError(sj, f"key {key}: a session with a rosbag takes its {key} from the bag's topics "
                                  f"(rosbag.topics; only mocap.base_pose may stand beside it, for a bag without a base body)")
-    bag, topics, joint, exposure = rosbag_spec(sj, cfg["rosbag"])
+    bag, topics, joint, exposure, readout = rosbag_spec(sj, cfg["rosbag"])
     base_pose = (cfg.get("mocap") or {}).get("base_pose")
     if base_pose is not None and not _valid_base_pose(base_pose):
         raise InputError(sj, "mocap.base_pose must be {\"p\": [x, y, z] (mm), \"q\": [qx, qy, qz, qw]} "
                              "with finite numbers and a non-zero quaternion")
-    cameras = {cam: CameraSource(video=bag, exposure_s=exposure.get(cam), topic=topics[cam])
+    cameras = {cam: CameraSource(video=bag, exposure_s=exposure.get(cam), readout_s=readout.get(cam, 0.0), topic=topics[cam])
                for cam in ("cam0", "cam1") if cam in topics}
     return Session(
         name=folder.resolve().name, path=folder, cameras=cameras, mocap_file=bag, tip="tip",

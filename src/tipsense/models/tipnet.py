@@ -10,9 +10,11 @@ texture it has. So TipNet
   as the whole of TipNet);
 - standardises the pixels with the training frames' statistics, or (``input_norm="image"``)
   each image with its own mean and spread, for rigs whose lighting changes between takes;
-- runs a shared three-layer trunk over every camera: a learned 4x4 patch projection, then two 3x3
-  convolutions each followed by a 2x2 max, as the seed's networks have (1.6 M multiply-adds per
-  camera, a 7x5 map), read flat (``spatial="flat"``: every cell in its place). Vision alone, the
+- runs a shared three-layer trunk over every camera, the seed's SimpleCNN shape at 120x90: a 5x5
+  stride-2 convolution and two 3x3 ones (16, 32, 64 channels), each followed by a 2x2 max (7.1 M
+  multiply-adds per camera, a 7x5 map), read flat (``spatial="flat"``: every cell in its place).
+  The former default, a learned 4x4 patch projection and 8/16/32 channels (``stem="patch4"``,
+  1.6 M), read less where the slits warp at large bends (docs/models.md). Vision alone, the
   former strided trunk with a spatial soft-argmax (``spatial="softargmax"``, K heatmaps whose
   expected image coordinates are the features; the defaults of model folders written before,
   ``FORMER_DEFAULT_ARCH``) missed even its training takes; the maxes fixed that (docs/models.md).
@@ -69,7 +71,7 @@ GATE_HIDDEN = 16  # fusion "gated": the gate's width (it reads 4 numbers)
 NO_LIMIT = 1e30  # novelty_limit before calibration: no frame is unfamiliar (finite, for ONNX)
 # The constructor's defaults before the pooled trunk, the servo history and the gate became them:
 # a model.json that leaves an option out was written with these (registry.load_model).
-FORMER_DEFAULT_ARCH = {"widths": [16, 32, 32], "strides": [4, 2, 1], "servo_history": False,
+FORMER_DEFAULT_ARCH = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "servo_history": False,
                        "spatial": "softargmax", "max_pools": None, "fusion": "single"}
 
 
@@ -108,19 +110,19 @@ class TipNet(nn.Module):
         servo: bool = True,
         temporal: str = "gru",
         orientation: bool = True,
-        widths: tuple[int, ...] = (8, 16, 32),
-        strides: tuple[int, ...] | None = (4, 1, 1),
+        widths: tuple[int, ...] = (16, 32, 64),
+        strides: tuple[int, ...] | None = (2, 1, 1),
         keypoints: int = 16,
         hidden: int = 64,
         pool: int = 1,
-        stem: str = "patch4",
+        stem: str = "conv",
         appearance: bool = True,
         input_norm: str = "dataset",
         novelty_image_stats: bool = True,
         servo_history: bool = True,
         spatial: str = "flat",
         map_channels: int = 8,
-        max_pools: tuple[int, ...] | None = (1, 2, 2),
+        max_pools: tuple[int, ...] | None = (2, 2, 2),
         fusion: str = "gated",
     ):
         super().__init__()

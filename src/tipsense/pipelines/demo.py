@@ -43,7 +43,10 @@ class DemoConfig:
     trajectories: int = 10
     seconds: float = 12.0
     size: tuple[int, int] = (480, 360)
-    epochs: int = 20  # TipNet's maximum (early stopping on the validation split)
+    # TipNet's maximum (early stopping on the validation split). 12, not train's 30 or the accuracy
+    # benchmark's 20: the SimpleCNN-sized trunk made each epoch 2x dearer, and on the demo's study 12
+    # epochs gave 90.0 mm² where 20 gave 88.5, in 105 s of training instead of 187
+    epochs: int = 12
     simplecnn_epochs: int = 8  # the seed's network costs ~20x more per sample: fewer epochs keep the demo short
     # The seed stops on the validation error; its network overfits the few training takes within a
     # couple of epochs (best epoch 2 of 8 on the demo's study), and the epochs after it only cost time.
