@@ -26,7 +26,7 @@ MAX_STEPS = 300
 STEP_PX = 4
 
 
-def _lens_rays(width: int, height: int, build, step: int = STEP_PX):
+def _lens_rays(width: int, height: int, build, cam: str, step: int = STEP_PX):
     """Pixel rows, columns and unit ray directions (N, 3) in the camera frame, the renderer's lens inverted."""
     from tipsense.sim.render.camera import _tilt
     from tipsense.sim.render.lens import LENS_K1, focal_px
@@ -39,7 +39,7 @@ def _lens_rays(width: int, height: int, build, step: int = STEP_PX):
         th -= (th * (1 + LENS_K1 * th**2) - r) / (1 + 3 * LENS_K1 * th**2)
     phi = np.arctan2(py, px)
     d = np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.cos(th)], -1).reshape(-1, 3)
-    return rows.ravel(), cols.ravel(), d @ _tilt(build).T
+    return rows.ravel(), cols.ravel(), d @ _tilt(build, cam).T
 
 
 def exact_fields(strains, build, cam: str, width: int, height: int):
@@ -56,12 +56,12 @@ def exact_fields(strains, build, cam: str, width: int, height: int):
     s_rest = np.linspace(0, build.length_mm, n_st)
     tree = cKDTree(line)
     N, Y, T = top_R[:, 0], top_R[:, 1], top_R[:, 2]
-    roll = np.radians(build.cam_roll_deg)
+    (ox, oy), _, roll_deg = build.mount(cam)
+    roll = np.radians(roll_deg)
     xc = np.cos(roll) * N - np.sin(roll) * Y
     basis = np.stack([xc, np.cross(-T, xc), -T], 1)
-    ox, oy = build.cam_offset_mm
     origin = line[-1] + ox * N + oy * Y
-    rows, cols, rays = _lens_rays(width, height, build)
+    rows, cols, rays = _lens_rays(width, height, build, cam)
     d = rays @ basis.T
     r_in = build.inner_radius_mm
     t = np.zeros(len(d))

@@ -195,3 +195,24 @@ def test_a_small_pictures_coarser_mesh_sees_what_the_full_size_mesh_sees():
     err_px = np.abs(coarse["s"] - fine_s)[ok] / per_px[ok]
     assert ok.sum() > 3000
     assert np.percentile(err_px, 90) < 0.5, np.percentile(err_px, 90)
+
+
+def test_each_camera_has_its_own_mounting():
+    """Each camera is glued into the top piece on its own: a drawn build tilts, shifts and rolls each
+    its own way, and a camera's picture follows its own mounting alone."""
+    from dataclasses import replace
+
+    from tipsense.sim.kinematics import draw_build
+
+    drawn = draw_build(np.random.default_rng(0), "A")
+    assert drawn.mount("cam0") != drawn.mount("cam1")
+    assert drawn.mount("cam0") == (drawn.cam_offset_mm, drawn.cam_tilt_deg, drawn.cam_roll_deg)
+    tilted = replace(BUILD, cam1_tilt_deg=(2.0, -1.5), cam1_roll_deg=4.0, cam1_offset_mm=(0.3, -0.2))
+    shape = _strains(kx=0.004)
+    pictures = {}
+    for name, build in (("straight", BUILD), ("tilted", tilted)):
+        for cam in ("cam0", "cam1"):
+            with CameraRenderer(build, cam, SIZE, LOOK) as ren:
+                pictures[name, cam] = ren.render(still_shapes(shape, 0.0, build, cam)).astype(int)
+    np.testing.assert_array_equal(pictures["straight", "cam0"], pictures["tilted", "cam0"])
+    assert np.abs(pictures["straight", "cam1"] - pictures["tilted", "cam1"]).mean() > 2.0

@@ -36,9 +36,13 @@ class Build:
     y_drift_mm: float = 1.2  # out-of-plane tip drift at full bend (sign: build-specific)
     twist_deg: float = 2.5  # tip twist about z at full bend
     pattern_phase: float = 0.0  # angular phase of the auxetic lattice, rad
-    cam_offset_mm: tuple = (0.0, 0.0)  # camera position offset in the tube cross-section (x, y)
-    cam_tilt_deg: tuple = (0.0, 0.0)  # camera tilt about its x and y axes
-    cam_roll_deg: float = 0.0  # camera roll about its optical axis
+    # each camera is glued into the top piece on its own, so each has its own mounting (cam0's, cam1's)
+    cam_offset_mm: tuple = (0.0, 0.0)  # cam0's position offset in its tube's cross-section (x, y)
+    cam_tilt_deg: tuple = (0.0, 0.0)  # cam0's tilt about its x and y axes
+    cam_roll_deg: float = 0.0  # cam0's roll about its optical axis
+    cam1_offset_mm: tuple = (0.0, 0.0)
+    cam1_tilt_deg: tuple = (0.0, 0.0)
+    cam1_roll_deg: float = 0.0
     # stiffness of the pair of tubes (see shape.py): in-plane bending, out-of-plane / in-plane, torsion.
     # 3e4 N mm^2 puts a 1 N tip force about 11 mm away on the straight finger, as soft HSA fingers do.
     bend_stiffness_nmm2: float = 3.2e4
@@ -53,6 +57,12 @@ class Build:
     @property
     def inner_radius_mm(self) -> float:
         return self.outer_radius_mm - self.wall_mm
+
+    def mount(self, cam: str) -> tuple[tuple, tuple, float]:
+        """``cam``'s (offset mm (x, y), tilt deg (about x, y), roll deg) in its tube."""
+        if cam == "cam1":
+            return self.cam1_offset_mm, self.cam1_tilt_deg, self.cam1_roll_deg
+        return self.cam_offset_mm, self.cam_tilt_deg, self.cam_roll_deg
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,11 +95,15 @@ def draw_build(rng: np.random.Generator, name: str) -> Build:
         lateral_stiffness_ratio=float(rng.uniform(2.2, 3.5)),
         torsion_stiffness_nmm2=float(rng.uniform(0.9e4, 1.6e4)),
     )
-    # the inertia and damping come from the build's own draws, not from rng, so that adding them
-    # moved no other draw of a study (the same seed gives the same fingers, takes and timing)
+    # the inertia and damping, and cam1's mounting, come from the build's own draws, not from rng, so
+    # that adding them moved no other draw of a study (the same seed gives the same fingers, takes
+    # and timing; cam0 keeps the mounting it had)
     own = own_generator(build.bend_gain_deg, build.pattern_phase, build.torsion_stiffness_nmm2)
-    return replace(build, tube_mass_g=float(own.uniform(20.0, 28.0)), tip_mass_g=float(own.uniform(20.0, 30.0)),
-                   damping_ratio=float(own.uniform(0.05, 0.12)))
+    build = replace(build, tube_mass_g=float(own.uniform(20.0, 28.0)), tip_mass_g=float(own.uniform(20.0, 30.0)),
+                    damping_ratio=float(own.uniform(0.05, 0.12)))
+    own = own_generator(build.cam_roll_deg, *build.cam_offset_mm, *build.cam_tilt_deg)
+    return replace(build, cam1_offset_mm=tuple(float(v) for v in own.normal(0, 0.3, 2)),
+                   cam1_tilt_deg=tuple(float(v) for v in own.normal(0, 1.0, 2)), cam1_roll_deg=float(own.normal(0, 3.0)))
 
 
 def own_generator(*values: float) -> np.random.Generator:

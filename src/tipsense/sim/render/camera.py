@@ -50,9 +50,9 @@ def _set(prog, name: str, value) -> None:
         prog[name].value = value
 
 
-def _tilt(build: Build) -> np.ndarray:
-    """The lens's tilt in the camera: camera frame = this @ lens frame."""
-    tx, ty = np.radians(build.cam_tilt_deg)
+def _tilt(build: Build, cam: str) -> np.ndarray:
+    """The lens's tilt in ``cam``: camera frame = this @ lens frame."""
+    tx, ty = np.radians(build.mount(cam)[1])
     cx, sx, cy, sy = np.cos(tx), np.sin(tx), np.cos(ty), np.sin(ty)
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
@@ -125,14 +125,14 @@ class CameraRenderer:
         dirt = np.zeros((4, 3))
         for i in range(4 if look.wear > 0.02 else 0):  # blotchy dirt: a few random plane waves on the unrolled tube
             dirt[i] = (rng.integers(1, 6), rng.uniform(0.03, 0.15), rng.uniform(0, 2 * np.pi))
-        ox, oy = b.cam_offset_mm
+        (ox, oy), _, roll_deg = b.mount(self.cam)
         leds = np.array([[ox + LED_RING_MM * np.cos(a), oy + LED_RING_MM * np.sin(a), 0.0]
                          for a in 0.3 + np.arange(6) * np.pi / 3])
         values = {"n_st": TUBE_STATIONS, "tube_len": float(b.length_mm), "r_in": float(b.inner_radius_mm),
                   "base_xy": (0.0, side * b.spacing_mm / 2), "size": (float(w), float(h)),
                   # numpy's rows are read as GLSL's columns: the lens tilt's transpose, lens <- camera
-                  "focal": float(focal_px(w)), "lens_k1": LENS_K1, "tilt_t": _tilt(b),
-                  "cam_off": (float(ox), float(oy)), "roll": float(np.radians(b.cam_roll_deg)),
+                  "focal": float(focal_px(w)), "lens_k1": LENS_K1, "tilt_t": _tilt(b, self.cam),
+                  "cam_off": (float(ox), float(oy)), "roll": float(np.radians(roll_deg)),
                   "socket_half": float(self._socket_half), "hand": self._hand,
                   "phase": float(b.pattern_phase), "wear": float(look.wear), "dirt": dirt, "n_dirt": 4 if look.wear > 0.02 else 0,
                   "leds": leds, "led_gain": float(LED_GAIN * look.led_power),
