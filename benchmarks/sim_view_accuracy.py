@@ -172,9 +172,42 @@ def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float 
     return {"step_deg": step_deg, "noise_floor_sd": floor, "steps": steps}
 
 
+def image_change_by_twist(size=(480, 360), bend_deg: float = 30.0, top_deg: float = 5.0, repeats: int = 6) -> dict:
+    """The same measure for the tip's twist about its axis, 1 degree a step, at ``bend_deg`` of bend,
+    for each camera: is the twist in the pictures at all (issue 26), beside a degree of bend?"""
+    from tipsense.prepare.reduce import luma_size, luma_small
+    from tipsense.sim.kinematics import draw_build
+    from tipsense.sim.render import CameraRenderer, Look, still_shapes
+    from tipsense.sim.shape import rest_strains
+
+    small = luma_size(*size)
+    build = draw_build(np.random.default_rng(0), "A")
+    rest = rest_strains([bend_deg], build)[0]
+    twists = np.arange(0.0, top_deg + 0.5, 1.0)
+    out = {"bend_deg": bend_deg, "cameras": {}}
+    for cam in ("cam0", "cam1"):
+        with CameraRenderer(build, cam, size, Look()) as ren:
+            def grey(strains) -> np.ndarray:
+                shapes = still_shapes(strains, 0.0, build, cam)
+                return np.mean([luma_small(ren.render(shapes), small).astype(np.float32) for _ in range(repeats)], 0)
+
+            images = [grey(rest + np.array([0.0, 0.0, np.radians(t) / build.length_mm])) for t in twists]
+            again = grey(rest)
+            bent = grey(rest_strains([bend_deg + 1.0], build)[0])
+        sd = float(np.std(np.stack(images)))
+        per_deg = [round(float(np.abs(b - a).mean()) / sd, 4) for a, b in zip(images[:-1], images[1:])]
+        floor = round(float(np.abs(again - images[0]).mean()) / sd, 4)
+        bend_step = round(float(np.abs(bent - images[0]).mean()) / sd, 4)
+        out["cameras"][cam] = {"per_twist_deg_sd": per_deg, "per_bend_deg_sd": bend_step, "noise_floor_sd": floor}
+        print(f"{cam} at {bend_deg:.0f} deg of bend: each degree of twist moves TipNet's grey input "
+              f"{min(per_deg):.3f}-{max(per_deg):.3f} image sd, a degree of bend {bend_step:.3f} (noise floor {floor:.3f})")
+    return out
+
+
 def main(size=(480, 360)) -> dict:
     out = {"benchmark": "sim_view_accuracy", "width": size[0], "height": size[1], "cases": fidelity(size),
-           "base_visible": base_visible(size), "image_change": image_change_by_bend(size)}
+           "base_visible": base_visible(size), "image_change": image_change_by_bend(size),
+           "twist_change": image_change_by_twist(size)}
     print(json.dumps(out))
     return out
 

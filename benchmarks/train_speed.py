@@ -58,7 +58,7 @@ def tipnet_step(data: Path, recipe: TipNetRecipe):
     takes = [seq.takes[t] for t in seq.trajectories]
     masks = [np.ones(len(tk.t), bool) for tk in takes]
     torch.manual_seed(0)
-    net = build_model("tipnet", input_size=seq.luma_size, servo=seq.has_servo, **recipe.arch)  # as train builds it
+    net = build_model("tipnet", input_size=seq.luma_size, servo=seq.has_servo, **recipe.arch).channels_last()  # as train builds it
     net.set_statistics(**B.statistics(seq, takes, masks, net.servo_history))
     # the windows train a copy, its image path frozen as after vision first
     win = copy.deepcopy(net)
