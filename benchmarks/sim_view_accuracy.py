@@ -141,6 +141,19 @@ def base_visible(size=(480, 360)) -> list:
     return visible
 
 
+def _mean_grey(render, small, repeats: int) -> np.ndarray:
+    """TipNet's grey input (``luma_small``, as prepare and the live estimator reduce a frame) of
+    ``render()``, averaged over ``repeats`` renders so that sensor noise cancels."""
+    from tipsense.prepare.reduce import luma_small
+
+    return np.mean([luma_small(render(), small).astype(np.float32) for _ in range(repeats)], 0)
+
+
+def _moved(a: np.ndarray, b: np.ndarray, sd: float) -> float:
+    """The mean |change| from image a to b, in units of the images' standard deviation."""
+    return round(float(np.abs(b - a).mean()) / sd, 4)
+
+
 def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float = 80.0, repeats: int = 6) -> dict:
     """How much the grey image TipNet reads (``tipsense.preprocess.luma_small``, as prepare and the
     live estimator reduce a frame) changes per step of bend, free finger, build A, default look: the
@@ -148,24 +161,23 @@ def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float 
     each a mean of ``repeats`` renders so that sensor noise cancels; and the same between two such
     means at one bend (the noise floor). Even steps out to the largest bends mean the camera does
     not go blind there: under-reach is not for want of signal."""
-    from tipsense.prepare.reduce import luma_size, luma_small
+    from tipsense.prepare.reduce import luma_size
     from tipsense.sim.kinematics import draw_build
     from tipsense.sim.render import CameraRenderer, Look
 
     small = luma_size(*size)
     with CameraRenderer(draw_build(np.random.default_rng(0), "A"), "cam0", size, Look()) as ren:
         def grey(bend: float) -> np.ndarray:
-            return np.mean([luma_small(ren.render_rest(bend, 0.0), small).astype(np.float32) for _ in range(repeats)], 0)
+            return _mean_grey(lambda: ren.render_rest(bend, 0.0), small, repeats)
 
         bends = np.arange(0.0, top_deg + step_deg / 2, step_deg)
         images = [grey(float(b)) for b in bends]
         mid = len(bends) // 2  # a second set of renders at one bend against the first
         again = grey(float(bends[mid]))
     sd = float(np.std(np.stack(images)))
-    steps = [{"from_deg": float(a), "to_deg": float(b),
-              "mean_abs_change_sd": round(float(np.abs(images[i + 1] - images[i]).mean()) / sd, 4)}
+    steps = [{"from_deg": float(a), "to_deg": float(b), "mean_abs_change_sd": _moved(images[i], images[i + 1], sd)}
              for i, (a, b) in enumerate(zip(bends[:-1], bends[1:]))]
-    floor = round(float(np.abs(again - images[mid]).mean()) / sd, 4)
+    floor = _moved(images[mid], again, sd)
     for c in steps:
         print(f"bend {c['from_deg']:2.0f} -> {c['to_deg']:2.0f} deg: TipNet's grey input moves "
               f"{c['mean_abs_change_sd']:.3f} image sd (noise floor {floor:.3f})")
@@ -175,7 +187,7 @@ def image_change_by_bend(size=(480, 360), step_deg: float = 5.0, top_deg: float 
 def image_change_by_twist(size=(480, 360), bend_deg: float = 30.0, top_deg: float = 5.0, repeats: int = 6) -> dict:
     """The same measure for the tip's twist about its axis, 1 degree a step, at ``bend_deg`` of bend,
     for each camera: is the twist in the pictures at all (issue 26), beside a degree of bend?"""
-    from tipsense.prepare.reduce import luma_size, luma_small
+    from tipsense.prepare.reduce import luma_size
     from tipsense.sim.kinematics import draw_build
     from tipsense.sim.render import CameraRenderer, Look, still_shapes
     from tipsense.sim.shape import rest_strains
@@ -189,15 +201,14 @@ def image_change_by_twist(size=(480, 360), bend_deg: float = 30.0, top_deg: floa
         with CameraRenderer(build, cam, size, Look()) as ren:
             def grey(strains) -> np.ndarray:
                 shapes = still_shapes(strains, 0.0, build, cam)
-                return np.mean([luma_small(ren.render(shapes), small).astype(np.float32) for _ in range(repeats)], 0)
+                return _mean_grey(lambda: ren.render(shapes), small, repeats)
 
             images = [grey(rest + np.array([0.0, 0.0, np.radians(t) / build.length_mm])) for t in twists]
             again = grey(rest)
             bent = grey(rest_strains([bend_deg + 1.0], build)[0])
         sd = float(np.std(np.stack(images)))
-        per_deg = [round(float(np.abs(b - a).mean()) / sd, 4) for a, b in zip(images[:-1], images[1:])]
-        floor = round(float(np.abs(again - images[0]).mean()) / sd, 4)
-        bend_step = round(float(np.abs(bent - images[0]).mean()) / sd, 4)
+        per_deg = [_moved(a, b, sd) for a, b in zip(images[:-1], images[1:])]
+        floor, bend_step = _moved(images[0], again, sd), _moved(images[0], bent, sd)
         out["cameras"][cam] = {"per_twist_deg_sd": per_deg, "per_bend_deg_sd": bend_step, "noise_floor_sd": floor}
         print(f"{cam} at {bend_deg:.0f} deg of bend: each degree of twist moves TipNet's grey input "
               f"{min(per_deg):.3f}-{max(per_deg):.3f} image sd, a degree of bend {bend_step:.3f} (noise floor {floor:.3f})")

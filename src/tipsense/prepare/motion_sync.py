@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import block_diag
 
+from .sync import picture_time
+
 # Candidate offsets are searched this far beyond the flash's bounds on each side, so the
 # correlation's peak is seen with its flanks; an answer outside the bounds is still refused.
 SEARCH_MARGIN_S = 0.030
@@ -163,8 +165,7 @@ def _peak(grid: np.ndarray, r: np.ndarray) -> tuple[float, int]:
 def _pairs(cam: CameraMotion, grid: np.ndarray, mocap_t: np.ndarray, tip: np.ndarray):
     """(image change, tip displacement (grid, pairs), pair midpoints) of the pairs usable at every offset."""
     t = np.asarray(cam.t, dtype=np.float64)
-    # an exposure shows the scene at about its middle, and a rolling shutter's picture at its middle row's
-    centre = t + 0.5 * (cam.exposure_s + cam.readout_s)
+    centre = picture_time(t, cam.exposure_s, cam.readout_s)
     usable = np.ones(t.size - 1, dtype=bool) if cam.usable is None else np.asarray(cam.usable, dtype=bool)
     change = np.asarray(cam.change, dtype=np.float64)
     change = change[:, None] if change.ndim == 1 else change

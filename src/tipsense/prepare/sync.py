@@ -106,6 +106,12 @@ def lit_fraction(thumb: np.ndarray, bright: np.ndarray, dark: np.ndarray) -> flo
 ROLLING_BANDS = 8
 
 
+def picture_time(t, exposure_s: float, readout_s: float = 0.0):
+    """When pictures whose exposures start at ``t`` show the scene: a picture shows it over its
+    exposure, so at about the exposure's middle, and under a rolling shutter at its middle row's."""
+    return t + 0.5 * (exposure_s + readout_s)
+
+
 def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
     """The falling-edge time that best explains the lit fractions of the exposures around it.
 
@@ -188,6 +194,7 @@ def find_camera_flash(
             f"({best:.1f}) and {j + 1} ({second:.1f}). {OFFSET_HINT}",
             frame=i + 1,
         )
+    frame_span = exposure_s + readout_s  # a frame's first row starts its exposure, its last row ends it this much later
     # Reference levels: a few surely-bright frames before the drop, surely-dark ones after it
     # (frames i and i+1 may be partly lit).
     b_idx = np.arange(max(0, i - 3), i)
@@ -234,15 +241,15 @@ def find_camera_flash(
         # have been lit for its whole exposure (its last row's included), so its end bounds the edge too.
         k = b - 1
         lo = float(t[k])
-        hi = float(t[k + 1]) if k + 1 < n else float(t[k]) + exposure_s + readout_s
+        hi = float(t[k + 1]) if k + 1 < n else float(t[k]) + frame_span
         if _below_full(levels, lit, k):
-            hi = min(hi, float(t[k]) + exposure_s + readout_s)
+            hi = min(hi, float(t[k]) + frame_span)
         off = 0.5 * (lo + hi)
         method = "frame"
     # The rising edge the same way: the first lit frame a ended its exposure (its last row's) after
     # the light came on, the frame before it ended before; a partly lit first frame started after it.
-    on_hi = float(t[a]) + exposure_s + readout_s
-    on_lo = float(t[a - 1]) + exposure_s + readout_s if a > 0 else -np.inf
+    on_hi = float(t[a]) + frame_span
+    on_lo = float(t[a - 1]) + frame_span if a > 0 else -np.inf
     if _below_full(levels, lit, a):
         on_lo = max(on_lo, float(t[a]))
     on = float(t[a]) if a > 0 else float(t[0])
