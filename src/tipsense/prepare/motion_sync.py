@@ -16,8 +16,6 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import block_diag
 
-from .sync import picture_time
-
 # Candidate offsets are searched this far beyond the flash's bounds on each side, so the
 # correlation's peak is seen with its flanks; an answer outside the bounds is still refused.
 SEARCH_MARGIN_S = 0.030
@@ -90,6 +88,12 @@ class MotionSync:
                 "uncertainty_s": self.uncertainty_s, "flash_offset_s": self.flash_offset_s,
                 "peak_correlation": self.peak_correlation, "sharpness": self.sharpness,
                 "jackknife_s": self.jackknife_s, "n_pairs": self.n_pairs, "reason": self.reason}
+
+
+def picture_time(t, exposure_s: float, readout_s: float = 0.0):
+    """When pictures whose exposures start at ``t`` show the scene: a picture shows it over its
+    exposure, so at about the exposure's middle, and under a rolling shutter at its middle row's."""
+    return t + 0.5 * (exposure_s + readout_s)
 
 
 def grey_small(rgb: np.ndarray, factor: int = 4) -> np.ndarray:

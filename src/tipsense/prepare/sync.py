@@ -106,12 +106,6 @@ def lit_fraction(thumb: np.ndarray, bright: np.ndarray, dark: np.ndarray) -> flo
 ROLLING_BANDS = 8
 
 
-def picture_time(t, exposure_s: float, readout_s: float = 0.0):
-    """When pictures whose exposures start at ``t`` show the scene: a picture shows it over its
-    exposure, so at about the exposure's middle, and under a rolling shutter at its middle row's."""
-    return t + 0.5 * (exposure_s + readout_s)
-
-
 def _fit_edge(t: np.ndarray, frac: np.ndarray, exposure_s: float) -> float:
     """The falling-edge time that best explains the lit fractions of the exposures around it.
 

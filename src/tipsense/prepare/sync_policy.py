@@ -152,7 +152,7 @@ def _pose_image_refinement(streams: dict[str, Stream], cam_flash: dict, t_m, tip
         if usable.sum() < 30:
             continue
         feats.append(refine.image_features(refine.undo_held_pixels(st.t, st.thumbs)[usable]))
-        times.append(sync.picture_time(st.t[usable], st.exposure_s, st.readout_s))
+        times.append(motion_sync.picture_time(st.t[usable], st.exposure_s, st.readout_s))
     return refine.refine_offset(times, feats, t_m, tip_B, flash_offset, window_s=window) if feats else None
 
 
