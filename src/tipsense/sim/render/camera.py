@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .exposure import CAMERA_TUBE, FrameShapes, still_shapes
+from .exposure import BLUR_PX_PER_TAP, CAMERA_TUBE, FrameShapes, still_shapes
 from .gl import gl_context
 from .lens import LENS_K1, focal_px
 from .look import Look
@@ -153,6 +153,7 @@ class CameraRenderer:
         _set(self._tone, "src", 0)
         _set(self._tone, "noise", 2)
         _set(self._tone, "noise_sigma", float(self.look.noise))
+        _set(self._tone, "px_per_tap", BLUR_PX_PER_TAP)
         _set(self._tone, "room_rgb", tuple(float(a) for a in self.look.ambient_rgb))
 
     def _scene_uniforms(self, **values) -> None:

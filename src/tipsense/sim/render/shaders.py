@@ -284,7 +284,8 @@ TONE = """
 #version 330
 uniform sampler2D src;        // (LED-lit light and flood light, room light, motion x, y in px over the exposure)
 uniform vec3 room_rgb;        // the colour of the room's light
-uniform int taps;             // instants of the exposure averaged (1: a still picture)
+uniform int taps;             // at most this many instants of the exposure averaged (1: a still picture)
+uniform float px_per_tap;     // and one more per this much of the pixel's own motion
 uniform sampler2D noise;      // unit normal draws, twice the picture each way (read at an offset per frame)
 uniform ivec2 noise_off;
 uniform float noise_sigma;
@@ -294,12 +295,17 @@ void main() {
     ivec2 p = ivec2(gl_FragCoord.xy);
     vec4 here = texelFetch(src, p, 0);
     vec2 light = here.xy;
-    if (taps > 1) {  // motion blur: the light along the pixel's path over the exposure, averaged
+    // motion blur: the light along the pixel's path over the exposure, averaged; the taps follow the
+    // pixel's own motion (the top of the tube moves with the camera, the base sweeps across), so a
+    // pixel that moves under a quarter of a pixel is read once
+    float moved = length(here.zw);
+    int n = moved < 0.25 ? 1 : min(taps, int(ceil(moved / px_per_tap)) + 1);
+    if (n > 1) {
         vec2 size = vec2(textureSize(src, 0));
         light = vec2(0.0);
-        for (int i = 0; i < taps; ++i)
-            light += texture(src, (gl_FragCoord.xy + ((float(i) + 0.5) / float(taps) - 0.5) * here.zw) / size).xy;
-        light /= float(taps);
+        for (int i = 0; i < n; ++i)
+            light += texture(src, (gl_FragCoord.xy + ((float(i) + 0.5) / float(n) - 0.5) * here.zw) / size).xy;
+        light /= float(n);
     }
     vec3 x = light.x + light.y * room_rgb;
     x += noise_sigma * texelFetch(noise, p + noise_off, 0).rgb;
