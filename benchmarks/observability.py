@@ -4,15 +4,19 @@ takes of a simulated study, the MSE of an untuned model as a share of the `mean`
 the base, in degrees), for cam0 alone, cam1 alone, both cameras, and the servo history alone.
 
     python benchmarks/observability.py --work DIR [--takes 60] [--seconds 15] [--size 480x360]
-                                       [--seed 7] [--out DIR] [--quick]
+                                       [--seed 7] [--out DIR] [--quick] [--learners trees,network]
+    python benchmarks/observability.py --data DATASET --out DIR [--seed 7]
 
-The study is simulated and prepared through the `tipsense` CLI (resumable steps under --work);
-the learner then reads the dataset's files (frames.parquet, cache/luma.npy): each camera's grey
-frame block-averaged to about 24x18 pixels, PCA fitted on the training takes, and one
-gradient-boosted tree ensemble (scikit-learn, default settings) per axis. The servo history is a
-set of lagged servo angles over the last 2 s built from frames.parquet's servo_deg. Takes are
-split by trajectory (a fifth of them, at least one, held out; seeded), the learner fits on the
-rest. Prints a markdown table (also written to --out/observability.md) and one JSON line last.
+The study is simulated and prepared through the `tipsense` CLI (resumable steps under --work), or
+``--data`` names a prepared dataset with both cameras and a servo log (a twin study prepared
+before, or a rig's own recordings). Two learners read the dataset's files (frames.parquet,
+cache/luma.npy): ``trees``, each camera's grey frame block-averaged to about 24x18 pixels, PCA
+fitted on the training takes, and one gradient-boosted tree ensemble (scikit-learn, default
+settings) per axis; ``network``, TipNet's image path trained frame by frame on the six axes at
+the luma cache's resolution (observability_cnn.py). The servo history (trees only) is a set of
+lagged servo angles over the last 2 s built from frames.parquet's servo_deg. Takes are split by
+trajectory (a fifth of them, at least one, held out; seeded), the learners fit on the rest.
+Prints a markdown table (also written to --out/observability.md) and one JSON line last.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ from tipsense.fsutil import write_text_atomic
 
 AXES = ("x", "y", "z", "rot_x", "rot_y", "rot_z")
 FEATURE_SETS = ("cam0", "cam1", "both", "servo history")
+PICTURE_SETS = ("cam0", "cam1", "both")  # what the network learner reads
+LEARNERS = ("trees", "network")
 SERVO_LAGS_S = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0)
 GRID_WIDTH = 24  # pixels across after block-averaging: enough for the slits' layout, few enough for PCA
 PCA_COMPONENTS = 40
@@ -85,15 +91,15 @@ def split_takes(takes: list[str], seed: int) -> tuple[list[str], list[str]]:
     return sorted(perm[n_test:]), sorted(perm[:n_test])
 
 
-def observability(data: Path, seed: int, threads: int = 1) -> dict:
-    """Per feature set and axis, test MSE over the mean baseline's test MSE (None for an axis
-    that does not move on the test takes), the learner on ``threads`` threads."""
+def observability(data: Path, seed: int, threads: int = 1, learners: tuple[str, ...] = LEARNERS) -> dict:
+    """Per learner, feature set and axis, test MSE over the mean baseline's test MSE (None for an
+    axis that does not move on the test takes), the learners on ``threads`` threads."""
     # Bounded: OpenMP's threads spin-waiting on a machine shared with other jobs crawl (20x here).
     with threadpool_limits(threads):
-        return _observability(data, seed)
+        return _observability(data, seed, learners, threads)
 
 
-def _observability(data: Path, seed: int) -> dict:
+def _observability(data: Path, seed: int, learners: tuple[str, ...], threads: int) -> dict:
     info = json.loads((data / "meta" / "info.json").read_text())
     frames = pd.read_parquet(data / "frames.parquet")
     if "cam1" not in set(frames["camera"]) or "servo_deg" not in frames:
@@ -105,28 +111,43 @@ def _observability(data: Path, seed: int) -> dict:
     train_takes, test_takes = split_takes(takes, seed)
     is_train = paired["trajectory"].isin(train_takes).to_numpy()
     y = targets(paired)
-    pixels = {cam: grey_features(data, paired[col].to_numpy(int))
-              for cam, col in (("cam0", "cache_index"), ("cam1", "cache_index_cam1"))}
-    reduced = {}
-    for cam, px in pixels.items():
-        pca = PCA(n_components=min(PCA_COMPONENTS, int(is_train.sum()) - 1, px.shape[1]), random_state=seed)
-        reduced[cam] = pca.fit(px[is_train]).transform(px)
-    features = {"cam0": reduced["cam0"], "cam1": reduced["cam1"], "both": np.hstack([reduced["cam0"], reduced["cam1"]]),
-                "servo history": np.concatenate([servo_features(g) for _, g in paired.groupby("trajectory", sort=True)])}
     baseline_mse = ((y[~is_train] - y[is_train].mean(axis=0)) ** 2).mean(axis=0)
+
+    def shares(pred: np.ndarray) -> dict:
+        mse = ((pred - y[~is_train]) ** 2).mean(axis=0)
+        # An axis that does not move on the test takes has nothing to recover: no share.
+        return {axis: float(mse[k] / baseline_mse[k]) if baseline_mse[k] > 1e-12 else None for k, axis in enumerate(AXES)}
+
     rows = {}
-    for name in FEATURE_SETS:
-        X = features[name]
-        share = {}
-        for k, axis in enumerate(AXES):
-            model = HistGradientBoostingRegressor(random_state=seed).fit(X[is_train], y[is_train, k])
-            mse = float(((model.predict(X[~is_train]) - y[~is_train, k]) ** 2).mean())
-            # An axis that does not move on the test takes has nothing to recover: no share.
-            share[axis] = mse / float(baseline_mse[k]) if baseline_mse[k] > 1e-12 else None
-        rows[name] = share
+    if "trees" in learners:
+        for name, X in tree_features(data, paired, is_train, seed).items():
+            rows[name] = shares(np.stack([HistGradientBoostingRegressor(random_state=seed).fit(X[is_train], y[is_train, k])
+                                          .predict(X[~is_train]) for k in range(len(AXES))], axis=1))
+    if "network" in learners:
+        import torch  # the trees need none of it
+        from observability_cnn import fit_and_predict, luma_frames
+
+        torch.set_num_threads(threads)
+        frames = {"cam0": luma_frames(data, paired["cache_index"].to_numpy(int)),
+                  "cam1": luma_frames(data, paired["cache_index_cam1"].to_numpy(int))}
+        for name in PICTURE_SETS:
+            x = np.stack([frames["cam0"], frames["cam1"]] if name == "both" else [frames[name]], axis=1)
+            rows[f"{name}, network"] = shares(fit_and_predict(x, y, is_train, seed))
     return {"shares": rows, "mean_baseline_mse": dict(zip(AXES, map(float, baseline_mse))),
             "train_takes": train_takes, "test_takes": test_takes,
             "frames": {"train": int(is_train.sum()), "test": int((~is_train).sum())}}
+
+
+def tree_features(data: Path, paired: pd.DataFrame, is_train: np.ndarray, seed: int) -> dict[str, np.ndarray]:
+    """The trees' inputs per feature set: each camera's thumbnail reduced by PCA (fitted on the
+    training frames), both cameras' side by side, the servo history."""
+    reduced = {}
+    for cam, col in (("cam0", "cache_index"), ("cam1", "cache_index_cam1")):
+        px = grey_features(data, paired[col].to_numpy(int))
+        pca = PCA(n_components=min(PCA_COMPONENTS, int(is_train.sum()) - 1, px.shape[1]), random_state=seed)
+        reduced[cam] = pca.fit(px[is_train]).transform(px)
+    return {"cam0": reduced["cam0"], "cam1": reduced["cam1"], "both": np.hstack([reduced["cam0"], reduced["cam1"]]),
+            "servo history": np.concatenate([servo_features(g) for _, g in paired.groupby("trajectory", sort=True)])}
 
 
 def table(result: dict) -> str:
@@ -141,8 +162,10 @@ def table(result: dict) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", type=Path, required=True, help="folder for the study and dataset (kept; reruns resume)")
+    ap.add_argument("--work", type=Path, default=None, help="folder for the study and dataset (kept; reruns resume)")
+    ap.add_argument("--data", type=Path, default=None, help="a prepared dataset to measure instead of simulating one")
     ap.add_argument("--out", type=Path, default=None, help="folder for observability.md (default: --work)")
+    ap.add_argument("--learners", default=",".join(LEARNERS), help="comma-separated subset of: " + ", ".join(LEARNERS))
     ap.add_argument("--takes", type=int, default=None, help="takes in the study (default 60; --quick 8)")
     ap.add_argument("--seconds", type=float, default=None, help="seconds per take (default 15; --quick 4)")
     ap.add_argument("--size", default=None, help="camera resolution WxH (default 480x360; --quick 96x72)")
@@ -154,32 +177,48 @@ def main(argv=None) -> int:
     takes = a.takes or (8 if a.quick else 60)
     seconds = a.seconds or (4.0 if a.quick else 15.0)
     size = a.size or ("96x72" if a.quick else "480x360")
+    learners = tuple(x for x in a.learners.split(",") if x)
     if takes < 3:
         ap.error("--takes must be at least 3")
-    work = a.work.resolve() / f"observability-{takes}x{seconds:g}s-{size}-seed{a.seed}"
+    if not learners or any(x not in LEARNERS for x in learners):
+        ap.error(f"--learners: choose from {', '.join(LEARNERS)}")
+    if (a.work is None) == (a.data is None):
+        ap.error("give --work (simulate a study) or --data (a prepared dataset)")
+    if a.data is not None and a.out is None:
+        ap.error("--data needs --out")
     out = (a.out or a.work).resolve()
-    steps = Steps(threads=a.threads)
     t0 = time.perf_counter()
-    try:
-        study = steps.folder(work / "study", steps.cli(
-            "simulate", "--out", work / "study", "--trajectories", takes, "--seconds", seconds, "--seed", a.seed,
-            "--size", size, "--conditions", a.conditions), "simulate")
-        data = steps.folder(work / "dataset", steps.cli("prepare", study, "--out", work / "dataset", "--no-progress"),
-                            "prepare", after=(study,))
-    except StepFailed as e:
-        print(f"observability: {e}", file=sys.stderr)
-        return 1
+    if a.data is not None:
+        data = a.data.resolve()
+        if not (data / "frames.parquet").is_file():
+            ap.error(f"{data / 'frames.parquet'}: not found (--data wants a folder `tipsense prepare` wrote)")
+        about = f"the dataset {data}"
+    else:
+        work = a.work.resolve() / f"observability-{takes}x{seconds:g}s-{size}-seed{a.seed}"
+        steps = Steps(threads=a.threads)
+        try:
+            study = steps.folder(work / "study", steps.cli(
+                "simulate", "--out", work / "study", "--trajectories", takes, "--seconds", seconds, "--seed", a.seed,
+                "--size", size, "--conditions", a.conditions), "simulate")
+            data = steps.folder(work / "dataset", steps.cli("prepare", study, "--out", work / "dataset", "--no-progress"),
+                                "prepare", after=(study,))
+        except StepFailed as e:
+            print(f"observability: {e}", file=sys.stderr)
+            return 1
+        about = f"a {takes}-take study ({seconds:g} s, {size}, seed {a.seed}, {a.conditions})"
     t1 = time.perf_counter()
-    steps.say("  fitting PCA + gradient-boosted trees per feature set and axis ...")
-    result = observability(data, a.seed, a.threads)
+    print(f"  fitting {' and '.join(learners)} per feature set ...", file=sys.stderr, flush=True)
+    result = observability(data, a.seed, a.threads, learners)
     result["seconds"] = {"study": t1 - t0, "learn": time.perf_counter() - t1}
-    text = (f"Observability on {len(result['test_takes'])} unseen takes of a {takes}-take study ({seconds:g} s, {size}, "
-            f"seed {a.seed}, {a.conditions}): test MSE as a share of the `mean` baseline's (1 = nothing learnt). "
-            "rot_*: the tip's rotation vector relative to the base, degrees.\n\n" + table(result) + "\n")
+    text = (f"Observability on {len(result['test_takes'])} unseen takes of {about}: test MSE as a share of the "
+            "`mean` baseline's (1 = nothing learnt). rot_*: the tip's rotation vector relative to the base, "
+            "degrees.\n\n" + table(result) + "\n")
     write_text_atomic(out / "observability.md", text)
     print(text)
-    print(json.dumps({"benchmark": "observability", "takes": takes, "seconds_per_take": seconds, "size": size,
-                      "seed": a.seed, "conditions": a.conditions, "dataset": str(data), **result,
+    study = {"seconds_per_take": seconds, "size": size, "conditions": a.conditions} if a.data is None else {}
+    print(json.dumps({"benchmark": "observability", "takes": len(result["train_takes"]) + len(result["test_takes"]),
+                      "simulated": a.data is None, **study, "seed": a.seed, "learners": list(learners),
+                      "dataset": str(data), **result,
                       "report": str(out / "observability.md")}))
     return 0
 

@@ -1,5 +1,6 @@
-"""benchmarks/observability.py: its learner finds an axis where a camera's pictures show it and
-nowhere else, pairs the cameras' frames correctly, and runs end to end on a tiny twin study."""
+"""benchmarks/observability.py: both its learners find an axis where a camera's pictures show it
+and nowhere else, it pairs the cameras' frames correctly, measures a prepared dataset given by
+--data, and runs end to end on a tiny twin study."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 sys.path.append(str(REPO / "benchmarks"))  # appended: its script names never shadow a package
 
-from observability import AXES, FEATURE_SETS, observability  # noqa: E402
+from observability import AXES, FEATURE_SETS, PICTURE_SETS, observability  # noqa: E402
 
 FPS = 30.0
 
@@ -69,8 +70,11 @@ def write_dataset(root: Path, takes: int = 10, frames: int = 150, seed: int = 0)
     return root
 
 
+NETWORK_ROWS = [f"{name}, network" for name in PICTURE_SETS]
+
+
 def test_each_camera_recovers_the_axis_it_shows_and_not_the_others(tmp_path):
-    r = observability(write_dataset(tmp_path / "ds"), seed=0)
+    r = observability(write_dataset(tmp_path / "ds"), seed=0, learners=("trees",))
     shares = r["shares"]
     assert set(shares) == set(FEATURE_SETS) and all(set(s) == set(AXES) for s in shares.values())
     assert shares["cam0"]["y"] < 0.3 and shares["cam0"]["z"] > 0.8  # cam0's bar is y
@@ -82,11 +86,34 @@ def test_each_camera_recovers_the_axis_it_shows_and_not_the_others(tmp_path):
     assert r["frames"]["test"] > 0 and set(r["test_takes"]).isdisjoint(r["train_takes"])
 
 
+def test_the_picture_network_reads_each_camera_at_full_resolution(tmp_path):
+    shares = observability(write_dataset(tmp_path / "ds", takes=6, frames=100), seed=0, learners=("network",))["shares"]
+    assert set(shares) == set(NETWORK_ROWS)
+    assert shares["cam0, network"]["y"] < 0.3 and shares["cam0, network"]["z"] > 0.8
+    assert shares["cam1, network"]["z"] < 0.3 and shares["cam1, network"]["y"] > 0.8
+    assert shares["both, network"]["y"] < 0.3 and shares["both, network"]["z"] < 0.3
+
+
+def test_a_prepared_dataset_is_measured_with_the_learners_asked(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    ds = write_dataset(tmp_path / "ds", takes=5, frames=60)
+    p = subprocess.run([sys.executable, str(REPO / "benchmarks" / "observability.py"), "--data", str(ds),
+                        "--out", str(tmp_path / "out"), "--learners", "trees", "--threads", "1"],
+                       capture_output=True, text=True, env=env, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-3000:]
+    result = json.loads(p.stdout.strip().splitlines()[-1])
+    assert result["simulated"] is False and result["takes"] == 5 and set(result["shares"]) == set(FEATURE_SETS)
+    assert "| servo history |" in (tmp_path / "out" / "observability.md").read_text()
+    p = subprocess.run([sys.executable, str(REPO / "benchmarks" / "observability.py"), "--data", str(tmp_path / "none"),
+                        "--out", str(tmp_path / "out2")], capture_output=True, text=True, env=env, cwd=REPO)
+    assert p.returncode != 0 and "frames.parquet" in p.stderr and not (tmp_path / "out2").exists()
+
+
 @pytest.mark.slow
 def test_tiny_twin_study_end_to_end(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run([sys.executable, str(REPO / "benchmarks" / "observability.py"), "--work", str(tmp_path),
-                        "--quick", "--takes", "4", "--seconds", "2", "--threads", "1"],
+                        "--quick", "--takes", "4", "--seconds", "2", "--threads", "1", "--learners", "trees"],
                        capture_output=True, text=True, env=env, cwd=REPO)
     assert p.returncode == 0, p.stderr[-3000:]
     result = json.loads(p.stdout.strip().splitlines()[-1])
