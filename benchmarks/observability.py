@@ -128,10 +128,10 @@ def _observability(data: Path, seed: int, learners: tuple[str, ...], threads: in
         from observability_cnn import fit_and_predict, luma_frames
 
         torch.set_num_threads(threads)
-        frames = {"cam0": luma_frames(data, paired["cache_index"].to_numpy(int)),
-                  "cam1": luma_frames(data, paired["cache_index_cam1"].to_numpy(int))}
+        pictures = {"cam0": luma_frames(data, paired["cache_index"].to_numpy(int)),
+                    "cam1": luma_frames(data, paired["cache_index_cam1"].to_numpy(int))}
         for name in PICTURE_SETS:
-            x = np.stack([frames["cam0"], frames["cam1"]] if name == "both" else [frames[name]], axis=1)
+            x = np.stack([pictures["cam0"], pictures["cam1"]] if name == "both" else [pictures[name]], axis=1)
             rows[f"{name}, network"] = shares(fit_and_predict(x, y, is_train, seed))
     return {"shares": rows, "mean_baseline_mse": dict(zip(AXES, map(float, baseline_mse))),
             "train_takes": train_takes, "test_takes": test_takes,
