@@ -8,6 +8,8 @@ picture's broad layout, this one reads it at the estimator's own resolution.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import torch
 from torch import nn
@@ -24,7 +26,11 @@ HIDDEN = 64
 
 def luma_frames(data, rows: np.ndarray) -> np.ndarray:
     """(N, H, W) uint8 grey frames of the given rows of the dataset's luma cache."""
-    cache = np.load(data / "cache" / "luma.npy", mmap_mode="r")
+    path = data / "cache" / "luma.npy"
+    if not path.is_file():
+        sys.exit(f"{path}: not found; the network learner reads TipNet's luma cache (prepare the recordings "
+                 "again with this tipsense, or pass --learners trees)")
+    cache = np.load(path, mmap_mode="r")
     order = np.argsort(rows)  # read the memory-mapped cache in order, put back as asked
     out = np.empty((len(rows), *cache.shape[1:3]), np.uint8)
     out[order] = cache[rows[order]]
