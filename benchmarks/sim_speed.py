@@ -3,8 +3,8 @@
 Prints human-readable lines, then one JSON line. The baseline in the same process is encoding
 alone (a constant frame), so the ratio shows what the renderer costs on top of the encoder. The
 take is a servo sweep with pushes across and in the bending plane, each frame drawn from the shapes
-over its readout and exposure (rolling shutter; the recorder has it off for now, at the same cost),
-blurred along each pixel's motion where the picture moves (motion blur).
+over its readout and exposure (the rolling shutter, as the recorder draws every take), blurred
+along each pixel's motion where the picture moves (motion blur, as many taps as that motion needs).
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
     print(f"renderer setup, first in a process (GL context, shaders, then per camera): {first_setup_s:.2f} s")
     print(f"renderer setup, each later take, per camera: {setup_s:.2f} s")
     print(f"shapes per frame (tube frames at {shapes[0].data.shape[0]} instants): {shapes_ms:.2f} ms")
-    print(f"motion blur taps: mean {taps.mean():.2f}, {np.mean(taps == 1):.0%} of frames one (still)")
+    print(f"motion blur taps a frame allows (each pixel takes what its own motion needs): mean {taps.mean():.2f}, {np.mean(taps == 1):.0%} of frames one (still)")
     print(f"encode only (baseline): {enc_fps:.1f} frames/s")
     print(f"render only, a still finger (no blur, no rolling shutter), CPU time: {still_fps:.1f} frames/s")
     print(f"render only, the loaded take, CPU time: {render_fps:.1f} frames/s")

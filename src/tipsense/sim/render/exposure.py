@@ -1,7 +1,8 @@
 """From a take's shape history to what each frame is drawn from: the shapes at a few instants over
 the frame's readout and exposure (the renderer interpolates between them per point and picture row:
-rolling shutter, and the motion over each row's exposure), and how many instants of the exposure its
-motion blur averages (one when the finger is still).
+rolling shutter, and the motion over each row's exposure), and at most how many instants of the
+exposure its motion blur averages (one when the finger is still; each pixel takes as many of them
+as its own motion needs, see the renderer's last pass).
 
 The Pi camera's sensor (IMX219) reads its rows one after the other: in the full-field 2x2 binned mode
 (1640x1232, at most 41.85 frames/s) the 1232 rows take about 1232 / 1260 lines of its shortest
@@ -31,8 +32,8 @@ SOCKET_SENSE = {"cam0": 1.0, "cam1": -1.0}  # the gears turn the two sockets in 
 class FrameShapes:
     """One frame's shapes of one tube: ``data`` (K, 3, M, 4) float32 rows per instant k and station m
     (position and the socket's turn in rad; the tube frame's x axis and the body curvature kx; its y
-    axis and ky), instants ``dt_s`` apart from the frame's start; ``blur_taps`` instants of each
-    row's exposure the motion blur averages."""
+    axis and ky), instants ``dt_s`` apart from the frame's start; ``blur_taps``: the most instants
+    of a row's exposure the motion blur averages at any pixel."""
 
     data: np.ndarray
     dt_s: float
@@ -64,7 +65,7 @@ def sample_times(t: np.ndarray, exposure_s: float, readout_s: float = READOUT_S)
 
 
 def blur_taps(data: np.ndarray, dt_s: float, exposure_s: float, focal_px: float, build) -> np.ndarray:
-    """(N,) blur taps per frame from (N, K, 3, M, 4) shapes: the image motion over one exposure (the
+    """(N,) the most blur taps per frame from (N, K, 3, M, 4) shapes: the image motion over one exposure (the
     camera's turn and shift against the tube, and the lattice sliding with the socket's turn), one
     tap per ``BLUR_PX_PER_TAP`` of it."""
     a = min(exposure_s / dt_s, data.shape[1] - 1) if dt_s > 0 else 0.0
