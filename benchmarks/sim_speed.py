@@ -81,7 +81,8 @@ def main(n_frames: int = 300, size=(480, 360)) -> dict:
     print(f"renderer setup, first in a process (GL context, shaders, then per camera): {first_setup_s:.2f} s")
     print(f"renderer setup, each later take, per camera: {setup_s:.2f} s")
     print(f"shapes per frame (tube frames at {shapes[0].data.shape[0]} instants): {shapes_ms:.2f} ms")
-    print(f"motion blur taps a frame allows (each pixel takes what its own motion needs): mean {taps.mean():.2f}, {np.mean(taps == 1):.0%} of frames one (still)")
+    print(f"motion blur taps a frame allows (each pixel takes what its own motion needs): mean {taps.mean():.2f}, "
+          f"{np.mean(taps == 1):.0%} of frames one (still)")
     print(f"encode only (baseline): {enc_fps:.1f} frames/s")
     print(f"render only, a still finger (no blur, no rolling shutter), CPU time: {still_fps:.1f} frames/s")
     print(f"render only, the loaded take, CPU time: {render_fps:.1f} frames/s")
