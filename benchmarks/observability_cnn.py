@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from tipsense.data.sequences import open_luma_cache, read_luma_rows
+from tipsense.errors import InputError
 from tipsense.learn.loop import cosine_rate
 from tipsense.learn.perturb import window_light_jitter
 from tipsense.models.tipnet import TipNet
@@ -26,15 +28,11 @@ HIDDEN = 64
 
 def luma_frames(data, rows: np.ndarray) -> np.ndarray:
     """(N, H, W) uint8 grey frames of the given rows of the dataset's luma cache."""
-    path = data / "cache" / "luma.npy"
-    if not path.is_file():
-        sys.exit(f"{path}: not found; the network learner reads TipNet's luma cache (prepare the recordings "
-                 "again with this tipsense, or pass --learners trees)")
-    cache = np.load(path, mmap_mode="r")
-    order = np.argsort(rows)  # read the memory-mapped cache in order, put back as asked
-    out = np.empty((len(rows), *cache.shape[1:3]), np.uint8)
-    out[order] = cache[rows[order]]
-    return out
+    try:
+        cache = open_luma_cache(data)
+    except InputError as e:
+        sys.exit(f"{e} (the network learner reads it; or pass --learners trees)")
+    return read_luma_rows(cache, rows)
 
 
 class PictureRegressor(nn.Module):

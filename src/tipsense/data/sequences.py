@@ -90,11 +90,7 @@ def open_sequences(path: str | Path, cameras: tuple[str, ...] | list[str] = ("ca
     info = read_json(info_path, missing="not a tipsense dataset folder (run `tipsense prepare` first)")
     if info.get("schema") != DATASET_SCHEMA:
         raise InputError(info_path, f"schema is {info.get('schema')!r}, expected {DATASET_SCHEMA!r}")
-    luma_path = path / "cache" / "luma.npy"
-    if not luma_path.is_file():
-        raise InputError(luma_path, "missing: this dataset has no luma cache (it was prepared by an older "
-                                    "tipsense); run `tipsense prepare` again to train TipNet on it")
-    luma = np.load(luma_path, mmap_mode="r")
+    luma = open_luma_cache(path)
     pq = path / "frames.parquet"
     try:
         frames = pd.read_parquet(pq)
@@ -150,13 +146,28 @@ def part_mask(take: Take, split: dict[str, Any], part: str) -> np.ndarray:
     return np.full(len(take.t), take.id in set(map(str, members)))
 
 
+def open_luma_cache(path: str | Path) -> np.ndarray:
+    """The dataset folder's luma cache, memory-mapped (N, h, w) uint8; an error naming the file
+    where the dataset has none."""
+    luma_path = Path(path) / "cache" / "luma.npy"
+    if not luma_path.is_file():
+        raise InputError(luma_path, "missing: this dataset has no luma cache (it was prepared by an older "
+                                    "tipsense); run `tipsense prepare` again to train TipNet on it")
+    return np.load(luma_path, mmap_mode="r")
+
+
 def read_luma(seq: SequenceData, luma_index: np.ndarray) -> np.ndarray:
     """uint8 (..., h, w) frames for an index array of any shape (one sorted memmap read)."""
+    return read_luma_rows(seq.luma, luma_index)
+
+
+def read_luma_rows(luma: np.ndarray, luma_index: np.ndarray) -> np.ndarray:
+    """``read_luma`` on a luma cache itself (open_luma_cache)."""
     flat = luma_index.reshape(-1)
     order = np.argsort(flat, kind="stable")
-    out = np.empty((len(flat), *seq.luma.shape[1:]), np.uint8)
-    out[order] = seq.luma[flat[order]]
-    return out.reshape(*luma_index.shape, *seq.luma.shape[1:])
+    out = np.empty((len(flat), *luma.shape[1:]), np.uint8)
+    out[order] = luma[flat[order]]
+    return out.reshape(*luma_index.shape, *luma.shape[1:])
 
 
 def windows(takes: list[Take], masks: list[np.ndarray], length: int, burn_in: int = 0, *,
