@@ -105,6 +105,15 @@ def test_image_change_scales_and_grey_small():
     rgb[:, 80:] = 200
     g = motion_sync.grey_small(rgb, 2)
     assert g.shape == (60, 80) and g[0, 0] == 0 and g[0, -1] == pytest.approx(200)
+    # any frame: each block's mean over its pixels and channels (the edge that fills no block dropped)
+    noisy = np.random.default_rng(0).integers(0, 256, (361, 482, 3), dtype=np.uint8)
+    for factor in (1, 3, 7, 30):
+        h, w = 361 // factor * factor, 482 // factor * factor
+        blocks = noisy[:h, :w].astype(np.float64).reshape(h // factor, factor, w // factor, factor, 3).mean(axis=(1, 3, 4))
+        np.testing.assert_allclose(motion_sync.grey_small(noisy, factor), blocks, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(motion_sync.grey_small(noisy[..., 0], factor),
+                                   noisy[:h, :w, 0].astype(np.float64).reshape(h // factor, factor, w // factor,
+                                                                               factor).mean(axis=(1, 3)), atol=1e-4)
     frames = np.stack([g, np.roll(g, 2, axis=1), np.roll(g, 2, axis=1)])
     ch = motion_sync.image_change(frames)
     assert ch.shape == (2, motion_sync.CHANGE_SCALES)

@@ -107,10 +107,10 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     run, run_seed = out / "run", out / "run_simplecnn"
     predictions, metrics = {}, {}
 
-    def judge_on_test(name: str, folder: Path) -> None:
-        predictions[name] = predict_dataset(folder, dataset)
-        metrics[name] = prediction_metrics(predictions[name], split="test")
-        write_report(folder, predictions[name], metrics[name], read_model_meta(folder))
+    def judge_on_test(name: str, folder: Path, frame_predictions: pd.DataFrame) -> None:
+        predictions[name] = frame_predictions
+        metrics[name] = prediction_metrics(frame_predictions, split="test")
+        write_report(folder, frame_predictions, metrics[name], read_model_meta(folder))
 
     with SimpleCNNTraining(dataset, run_seed, cfg, console) as simplecnn:
         with torch_threads(simplecnn.threads_here):
@@ -118,17 +118,19 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
                   device=cfg.device)
             timings["train_tipnet"] = time.perf_counter() - t0
 
-            # TipNet and the baselines are judged while SimpleCNN may still be training beside.
+            # TipNet is judged while SimpleCNN may still be training beside; the baselines are fitted
+            # there once it is done, where a core would otherwise wait for TipNet.
             t0 = _step(console, 4, total, "evaluating on the unseen test trajectories, with baselines")
-            judge_on_test("TipNet", run)
+            judge_on_test("TipNet", run, predict_dataset(run, dataset))
             split = json.loads((run / "split.json").read_text())
-            # The baselines are fitted and judged on exactly the networks' split.
-            baselines = {name: evaluate_baseline(name, dataset, split=split, seed=cfg.seed)
-                         for name in ("mean", "servo", "servo-history", "werner")}
         wait_started = time.perf_counter()
-        timings["train_simplecnn"] = simplecnn.wait()
+        judged = simplecnn.wait()
         waited = time.perf_counter() - wait_started
-    judge_on_test("SimpleCNN", run_seed)
+    if judged["split"] != split:  # the baselines must be judged on exactly the networks' split
+        raise TipsenseError(f"SimpleCNN's split ({run_seed / 'split.json'}) is not TipNet's ({run / 'split.json'})")
+    timings["train_simplecnn"] = judged["train_seconds"]
+    baselines = judged["baselines"]
+    judge_on_test("SimpleCNN", run_seed, judged["predictions"])
     timings["evaluate"] = time.perf_counter() - t0 - waited  # the evaluation's own time, not the wait
 
     t0 = _step(console, 5, total, "exporting TipNet to ONNX")
@@ -145,8 +147,9 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     timings["live"] = time.perf_counter() - t0
 
     t0 = _step(console, 7, total, "benchmarking decoded frames -> pose for both networks")
+    # on the test take's own two videos (the bench would otherwise simulate a clip of its own, 10 s)
     bench = run_bench(models=[str(run), str(run_seed)], backends=["onnxruntime", "torch"], threads=[1],
-                      n_frames=cfg.bench_frames)
+                      n_frames=cfg.bench_frames, clip=session_dir / "cam0.mp4")
     timings["bench"] = time.perf_counter() - t0
 
     t0 = _step(console, 8, total, "writing the report and the annotated video")
@@ -176,26 +179,44 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     return summary
 
 
-class SimpleCNNTraining:
-    """SimpleCNN's training (the seed's recipe) into ``out``, for the demo to judge beside TipNet.
+BASELINES = ("mean", "servo", "servo-history", "werner")
 
-    On a CPU of two cores or more it trains in a spawned process (silent) on half the cores from
+
+def train_and_judge_simplecnn(dataset: Path, out: Path, **train_kwargs) -> dict:
+    """SimpleCNN trained into ``out``, its test takes predicted, and the baselines fitted and judged
+    on its split (the networks' split: both draw it from the dataset and the seed)."""
+    started = time.perf_counter()
+    summary = train(dataset, out, **train_kwargs)
+    train_seconds = time.perf_counter() - started
+    split = json.loads((out / "split.json").read_text())
+    baselines = {name: evaluate_baseline(name, dataset, split=split, seed=train_kwargs["seed"]) for name in BASELINES}
+    return {"summary": summary, "train_seconds": train_seconds, "split": split,
+            "predictions": predict_dataset(out, dataset), "baselines": baselines}
+
+
+class SimpleCNNTraining:
+    """SimpleCNN's training (the seed's recipe) into ``out``, its test predictions and the
+    baselines, for the demo to judge beside TipNet (``train_and_judge_simplecnn``).
+
+    On a CPU of two cores or more it runs in a spawned process (silent) on half the cores from
     the start of the ``with`` block, while TipNet trains and is judged here on the rest
     (``threads_here``). On the demo's study this took 232 s in all, where the two trainings one
     after the other on both cores took 268 s: neither network keeps a second thread fully busy,
-    and TipNet's evaluation fills the time SimpleCNN still needs. One thread instead of two rounds
-    floats otherwise, which moved both networks' test MSE by 7-10 % there. Elsewhere (a GPU, one
-    core) it trains in turn, when ``wait`` is called. ``wait`` returns its training seconds."""
+    and TipNet's evaluation fills the time SimpleCNN still needs. SimpleCNN's training is the
+    shorter (96 s against TipNet's 130 there), so the baselines (10 s) are fitted in its process
+    once it is done. One thread instead of two rounds floats otherwise, which moved both
+    networks' test MSE by 7-10 % there. Elsewhere (a GPU, one core) it all runs in turn, when
+    ``wait`` is called, which returns ``train_and_judge_simplecnn``'s dict."""
 
     def __init__(self, dataset: Path, out: Path, cfg: DemoConfig, console: Console):
-        self.console, self.train = console, train
+        self.console = console
         self.args = (dataset, out)
         self.kwargs = dict(model="simplecnn", split="trajectory", jitter=0.2, normalize=True,
                            epochs=cfg.simplecnn_epochs, patience=cfg.simplecnn_patience, seed=cfg.seed, device=cfg.device)
         cores = usable_cores()
         beside = resolve_device(cfg.device).type == "cpu" and cores >= 2
-        self.job = BackgroundJob("training SimpleCNN", train, *self.args, threads=cores // 2, progress=False,
-                                 **self.kwargs) if beside else None
+        self.job = BackgroundJob("training SimpleCNN", train_and_judge_simplecnn, *self.args, threads=cores // 2,
+                                 progress=False, **self.kwargs) if beside else None
         self.threads_here = cores - cores // 2 if beside else torch.get_num_threads()
         self.cores = cores
 
@@ -210,15 +231,15 @@ class SimpleCNNTraining:
         if self.job is not None:
             self.job.__exit__(*exc)
 
-    def wait(self) -> float:
+    def wait(self) -> dict:
         if self.job is None:
-            t0 = time.perf_counter()
-            self.train(*self.args, **self.kwargs)
-            return time.perf_counter() - t0
-        with self.console.status("SimpleCNN is still training beside"):
-            summary, seconds = self.job.result()
-        self.console.print(f"SimpleCNN: best epoch {summary['best_epoch']} of {summary['epochs_run']}, trained in {seconds:.0f} s")
-        return seconds
+            return train_and_judge_simplecnn(*self.args, **self.kwargs)
+        with self.console.status("SimpleCNN (and the baselines) still running beside"):
+            judged, _ = self.job.result()
+        summary = judged["summary"]
+        self.console.print(f"SimpleCNN: best epoch {summary['best_epoch']} of {summary['epochs_run']}, "
+                           f"trained in {judged['train_seconds']:.0f} s")
+        return judged
 
 
 def _live_vs_truth(live_jsonl: Path, session_dir: Path) -> dict:

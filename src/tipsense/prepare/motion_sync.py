@@ -100,11 +100,18 @@ def grey_small(rgb: np.ndarray, factor: int = 4) -> np.ndarray:
     """HxWx3 (or HxW) uint8 -> float32 grey, block-averaged by ``factor`` (the edge rows and
     columns that do not fill a block are dropped). Averaging, unlike picking pixels, keeps sensor
     noise out of the motion signal."""
-    g = np.asarray(rgb, dtype=np.float32)
-    if g.ndim == 3:
-        g = g.mean(axis=2)
-    h, w = (g.shape[0] // factor) * factor, (g.shape[1] // factor) * factor
-    return g[:h, :w].reshape(h // factor, factor, w // factor, factor).mean(axis=(1, 3))
+    a = np.asarray(rgb)
+    if a.ndim == 2:
+        a = a[:, :, None]
+    c = a.shape[2]
+    h, w = (a.shape[0] // factor) * factor, (a.shape[1] // factor) * factor
+    # Exact integer sums, the block's rows first (contiguous adds), then its columns and channels:
+    # every frame of every camera passes here, and the float mean over the channels then the
+    # blocks cost 4.2 ms a 480x360 frame, most of decoding it; this takes 0.2.
+    wide = np.uint16 if a.dtype == np.uint8 and factor * 255 <= np.iinfo(np.uint16).max else np.uint64
+    rows = a[:h, :w].reshape(h // factor, factor, w * c).sum(axis=1, dtype=wide)
+    blocks = rows.reshape(h // factor, w // factor, factor * c).sum(axis=2, dtype=np.uint64)
+    return blocks.astype(np.float32) / np.float32(factor * factor * c)
 
 
 def image_change(frames: np.ndarray, scales: int = CHANGE_SCALES) -> np.ndarray:
