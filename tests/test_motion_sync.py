@@ -114,6 +114,8 @@ def test_image_change_scales_and_grey_small():
         np.testing.assert_allclose(motion_sync.grey_small(noisy[..., 0], factor),
                                    noisy[:h, :w, 0].astype(np.float64).reshape(h // factor, factor, w // factor,
                                                                                factor).mean(axis=(1, 3)), atol=1e-4)
+    np.testing.assert_allclose(motion_sync.grey_small(noisy / 255.0, 7), motion_sync.grey_small(noisy, 7) / 255.0,
+                               atol=1e-6)  # frames in [0, 1] average alike
     frames = np.stack([g, np.roll(g, 2, axis=1), np.roll(g, 2, axis=1)])
     ch = motion_sync.image_change(frames)
     assert ch.shape == (2, motion_sync.CHANGE_SCALES)

@@ -97,9 +97,9 @@ def picture_time(t, exposure_s: float, readout_s: float = 0.0):
 
 
 def grey_small(rgb: np.ndarray, factor: int = 4) -> np.ndarray:
-    """HxWx3 (or HxW) uint8 -> float32 grey, block-averaged by ``factor`` (the edge rows and
-    columns that do not fill a block are dropped). Averaging, unlike picking pixels, keeps sensor
-    noise out of the motion signal."""
+    """HxWx3 (or HxW) uint8 (or any integers or floats) -> float32 grey, block-averaged by
+    ``factor`` (the edge rows and columns that do not fill a block are dropped). Averaging, unlike
+    picking pixels, keeps sensor noise out of the motion signal."""
     a = np.asarray(rgb)
     if a.ndim == 2:
         a = a[:, :, None]
@@ -108,10 +108,13 @@ def grey_small(rgb: np.ndarray, factor: int = 4) -> np.ndarray:
     # Exact integer sums, the block's rows first (contiguous adds), then its columns and channels:
     # every frame of every camera passes here, and the float mean over the channels then the
     # blocks cost 4.2 ms a 480x360 frame, most of decoding it; this takes 0.2.
-    wide = np.uint16 if a.dtype == np.uint8 and factor * 255 <= np.iinfo(np.uint16).max else np.uint64
+    exact = np.issubdtype(a.dtype, np.integer)
+    total = np.int64 if exact else np.float64
+    wide = np.uint16 if a.dtype == np.uint8 and factor * 255 <= np.iinfo(np.uint16).max else total
     rows = a[:h, :w].reshape(h // factor, factor, w * c).sum(axis=1, dtype=wide)
-    blocks = rows.reshape(h // factor, w // factor, factor * c).sum(axis=2, dtype=np.uint64)
-    return blocks.astype(np.float32) / np.float32(factor * factor * c)
+    blocks = rows.reshape(h // factor, w // factor, factor * c).sum(axis=2, dtype=total)
+    n = factor * factor * c
+    return blocks.astype(np.float32) / np.float32(n) if exact else (blocks / n).astype(np.float32)
 
 
 def image_change(frames: np.ndarray, scales: int = CHANGE_SCALES) -> np.ndarray:
