@@ -25,7 +25,7 @@ from ..deploy.bench import run_bench
 from ..deploy.export import export_onnx
 from ..deploy.live.loop import run_live
 from ..errors import OutputExistsError, TipsenseError
-from ..learn.baselines import evaluate_baseline
+from ..learn.baselines import BASELINES, evaluate_baseline
 from ..learn.evaluate import predict_dataset
 from ..learn.metrics import position_metrics, prediction_metrics
 from ..learn.train import resolve_device, train
@@ -177,9 +177,6 @@ def _run(out: Path, cfg: DemoConfig, console: Console) -> dict:
     summary["report"] = {"markdown": str(report_md), "html": str(report_html)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     return summary
-
-
-BASELINES = ("mean", "servo", "servo-history", "werner")
 
 
 def train_and_judge_simplecnn(dataset: Path, out: Path, **train_kwargs) -> dict:
