@@ -6,7 +6,8 @@ Steps talk to tipsense only through its CLI and the files it documents (docs/for
 benchmarks keep working while the package's modules move. Each step is its own process: where the
 system can fork, a child of this process that has the heavy libraries imported already (torch,
 its compiler front end that the optimisers load, pandas, scikit-learn: about 4.5 s of every
-training's start-up here), else a fresh `python -m tipsense.cli`.
+training's start-up here), else a fresh `python -m tipsense.cli` (or `python SCRIPT` for a
+benchmark script of this folder).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import importlib
 import importlib.util
 import json
 import os
+import runpy
 import shutil
 import subprocess
 import sys
@@ -78,10 +80,11 @@ def _preload(verb: str) -> None:
                 pass
 
 
-def run_forked(args: list[str], env: dict[str, str], threads: int) -> subprocess.CompletedProcess:
-    """``tipsense ARGS`` in a forked child of this process: its own memory, exit code and output (read
-    back as text), as ``subprocess.run(..., capture_output=True, text=True)`` gives them."""
-    _preload(args[0] if args else "")
+def run_forked(args: list[str], env: dict[str, str], threads: int, script: Path | None = None) -> subprocess.CompletedProcess:
+    """``tipsense ARGS`` (or, given ``script``, ``python SCRIPT ARGS``) in a forked child of this
+    process: its own memory, exit code and output (read back as text), as ``subprocess.run(...,
+    capture_output=True, text=True)`` gives them."""
+    _preload(args[0] if args and script is None else "")
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         sys.stdout.flush()
         sys.stderr.flush()
@@ -99,9 +102,14 @@ def run_forked(args: list[str], env: dict[str, str], threads: int) -> subprocess
                 # the environment's thread counts were read when this process imported them
                 torch.set_num_threads(threads)
                 threadpool_limits(threads)
-                from tipsense.cli import app
+                if script is None:
+                    from tipsense.cli import app
 
-                app(args=args, prog_name="tipsense")
+                    app(args=args, prog_name="tipsense")
+                else:  # as `python SCRIPT ARGS` runs it
+                    sys.argv = [str(script), *args]
+                    sys.path.insert(0, str(script.parent))
+                    runpy.run_path(str(script), run_name="__main__")
                 code = 0
             except SystemExit as e:
                 code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
@@ -119,7 +127,7 @@ def run_forked(args: list[str], env: dict[str, str], threads: int) -> subprocess
         for f in (out, err):
             f.seek(0)
             texts.append(f.read().decode("utf-8", "replace"))
-    return subprocess.CompletedProcess(["tipsense", *args], code, *texts)
+    return subprocess.CompletedProcess([*([sys.executable, str(script)] if script else ["tipsense"]), *args], code, *texts)
 
 
 @dataclass
@@ -147,6 +155,8 @@ class Steps:
         prefix = tipsense_command()
         if hasattr(os, "fork") and argv[:len(prefix)] == prefix:
             p = run_forked([str(a) for a in argv[len(prefix):]], self._env(), self.threads)
+        elif hasattr(os, "fork") and len(argv) > 1 and argv[0] == sys.executable and str(argv[1]).endswith(".py"):
+            p = run_forked([str(a) for a in argv[2:]], self._env(), self.threads, script=Path(argv[1]))
         else:
             p = subprocess.run(argv, capture_output=True, text=True, env=self._env())
         took = time.perf_counter() - t0

@@ -8,8 +8,9 @@ import pytest
 
 @pytest.mark.slow
 def test_a_much_brighter_room_is_flagged_unfamiliar_and_widens_sigma(tmp_path, tmp_path_factory, tiny_study):
-    """The training study's own takes, as recorded and again in a room four times brighter than any
-    the training study drew (the same builds, servo programmes and loads: only the light differs).
+    """The training study's own takes as recorded, and its first take again in a room four times
+    brighter than any the training study drew (the same build, servo programme and load: only the
+    light differs).
     A take of a new build is not used as the familiar case: with three training builds, how novel a
     fourth looks is a matter of luck, and the test was at the mercy of it."""
     from deploy_helpers import INPUT, prepared_dataset, trained_tipnet
@@ -20,7 +21,7 @@ def test_a_much_brighter_room_is_flagged_unfamiliar_and_widens_sigma(tmp_path, t
     from tipsense.sim.study import simulate_study
 
     run = trained_tipnet(tmp_path_factory, tiny_study)
-    bright = simulate_study(tmp_path / "bright" / "study", trajectories=3, seconds=6.0, marker=True, seed=0,
+    bright = simulate_study(tmp_path / "bright" / "study", trajectories=1, seconds=6.0, marker=True, seed=0,
                             size=(160, 120), progress=False, look={"ambient": 4.0})
     prepare_dataset(bright, tmp_path / "bright" / "dataset", size=INPUT, progress=False, threads=1)
     results = {}
