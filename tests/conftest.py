@@ -47,6 +47,12 @@ def tiny_study(tmp_path_factory) -> Path:
     return built_once(tmp_path_factory, "tiny_study", simulate) / "study"
 
 
+def pytest_configure(config):
+    from cores import pin_xdist_worker
+
+    pin_xdist_worker()
+
+
 def pytest_collection_modifyitems(config, items):
     """Files holding slow tests run first: the two xdist workers take files in this order, so the
     long end-to-end files start at once and the many short ones fill in around them, instead of a

@@ -43,7 +43,9 @@ def encode_clip(path: Path, frames: np.ndarray, *, fps: int = FPS, t0: float = 0
         s = c.add_stream("libx264", rate=fps)
         s.width, s.height, s.pix_fmt = w, h, "yuv420p"
         s.time_base = s.codec_context.time_base = Fraction(1, 90000)
-        s.options = {"crf": "18", "preset": "ultrafast"}
+        # one encoder thread, as the rig's writer (tipsense.io.videowrite): the same bytes on a
+        # machine of any core count
+        s.options = {"crf": "18", "preset": "ultrafast", "threads": "1"}
         for i, img in enumerate(frames):
             f = av.VideoFrame.from_ndarray(img, format="rgb24")
             f.pts, f.time_base = round(times[i] * 90000), s.time_base

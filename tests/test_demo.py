@@ -8,6 +8,7 @@ import av
 import pytest
 from typer.testing import CliRunner
 
+from cores import ALL_CORES, on_all_cores
 from tipsense.cli import app
 
 pytestmark = pytest.mark.slow
@@ -16,12 +17,15 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo") / "demo"
-    result = CliRunner().invoke(
-        app,
-        ["demo", "--out", str(out), "--trajectories", "5", "--seconds", "4", "--size", "96x72",
-         "--epochs", "2", "--simplecnn-epochs", "1", "--bench-frames", "20", "--json"],
-    )
+    with on_all_cores():  # as on a user's machine: SimpleCNN trains in its own process beside TipNet
+        result = CliRunner().invoke(
+            app,
+            ["demo", "--out", str(out), "--trajectories", "5", "--seconds", "4", "--size", "96x72",
+             "--epochs", "2", "--simplecnn-epochs", "1", "--bench-frames", "20", "--json"],
+        )
     assert result.exit_code == 0, result.output
+    if len(ALL_CORES) >= 2:
+        assert "SimpleCNN trains beside TipNet" in result.output  # the path a machine of several cores takes
     summary = json.loads(result.stdout.strip().splitlines()[-1])
     return out, summary
 

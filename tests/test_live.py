@@ -106,7 +106,9 @@ def test_udp_datagrams_reach_localhost(run, clip):
 def test_corrupt_frames_are_skipped_and_counted(run, clip, tmp_path, capsys):
     data = bytearray(clip.read_bytes())
     mid = len(data) // 2
-    data[mid : mid + 400] = np.random.default_rng(1).integers(0, 255, 400, dtype=np.uint8).tobytes()
+    # 3000 bytes: the H.264 decoder conceals a smaller hole in this clip's one slice a frame, and a
+    # concealed frame decodes without an error
+    data[mid : mid + 3000] = np.random.default_rng(1).integers(0, 255, 3000, dtype=np.uint8).tobytes()
     bad = tmp_path / "damaged.mp4"
     bad.write_bytes(bytes(data))
     stats = run_live(run, str(bad), out="-", fast=True)
@@ -260,10 +262,24 @@ def test_run_on_simulated_video_tracks_the_truth(tmp_path_factory, tiny_study, t
     assert rmse[0] < 0.3 * want[:, 0].std() and rmse[2] < 0.5 * want[:, 2].std()
 
 
+def camera_paced(source_class):
+    """``source_class`` delivering its frames at FPS, as a camera does, instead of as fast as the
+    file decodes: a file decoded flat out on one core leaves the estimator a frame in ten, and the
+    tests below would wait through a reopen for every few frames."""
+
+    class Paced(source_class):
+        def frames(self):
+            for fr in super().frames():
+                time.sleep(1 / FPS)
+                yield fr
+
+    return Paced
+
+
 def test_unplugged_device_error_counts_as_a_lost_camera(run, clip, capsys):
     from tipsense.deploy.live.sources import _AvSource
 
-    class Unplugged(_AvSource):
+    class Unplugged(camera_paced(_AvSource)):
         """The real decoder; after 5 frames, the error PyAV raises when a V4L2 device is pulled."""
 
         pulled = False
@@ -288,7 +304,7 @@ def test_lost_camera_is_reopened_then_given_up(run, clip, tmp_path, capsys):
     # A live source whose stream ends is a camera that went away: it must be reopened.
     cam = tmp_path / "cam.mp4"
     shutil.copy(clip, cam)
-    src = _AvSource(str(cam), live=True)
+    src = camera_paced(_AvSource)(str(cam), live=True)
     src.open()
     stats = run_live(run, src, out="-", max_frames=2 * N + 3, reopen_s=2.0)
     assert stats["reopened"] >= 2 and stats["frames"] == 2 * N + 3

@@ -155,7 +155,10 @@ class VideoReader:
                 yield i, t, (frame if fmt is None else frame.to_ndarray(format=fmt))
                 i += 1
         except av.error.FFmpegError as e:
-            raise InputError(self.path, f"decoding failed: {e}", frame=i) from None
+            # A file cut short fails here or ends early below, as the decoder's threads have it: the
+            # same count either way.
+            of = f" after {i} of {self.frame_count} frames (truncated or damaged?)" if self.frame_count else ""
+            raise InputError(self.path, f"decoding failed{of}: {e}", frame=i) from None
         finally:
             self.close()
         if self._pts is not None and i != len(self._pts):

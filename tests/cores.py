@@ -1,0 +1,38 @@
+"""Which cores the tests run on: each xdist worker on a core of its own, and a way back to all of
+them for a test that stands for a user's machine of several cores."""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+
+# The cores this test session was given, read before any worker is pinned to one of them.
+ALL_CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+
+def pin_xdist_worker() -> None:
+    """Put this xdist worker on a core of its own, where there are as many cores as workers. What
+    runs in it (and the processes it starts) then sizes itself to one core, as on a one-core
+    machine, instead of both workers each starting a process or thread per core of the machine and
+    fighting over them: on the 2-core CI machine the simulator's second process, SimpleCNN's
+    process beside the demo's TipNet and prepare's decoder threads cost CPU time and bought no
+    speed there."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if worker.startswith("gw") and ALL_CORES and count <= len(ALL_CORES):
+        os.sched_setaffinity(0, {ALL_CORES[int(worker[2:]) % len(ALL_CORES)]})
+
+
+@contextmanager
+def on_all_cores():
+    """Run the block on every core the session was given (as a user's machine of several cores
+    runs it), then return to this worker's own."""
+    if not ALL_CORES:
+        yield
+        return
+    mine = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, set(ALL_CORES))
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, mine)
