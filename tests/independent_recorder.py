@@ -58,19 +58,28 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     return np.clip(80 + big, 20, 140)
 
 
-def _view(tex: np.ndarray, p: np.ndarray, h: int, w: int) -> np.ndarray:
-    """What the camera sees with the tip at p (mm): the plate slid by the tip's x, y and zoomed by z,
-    a bright round socket on it, inside a dark vignette."""
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    zoom = 95.0 / p[2]
-    cx, cy = w / 2 - PX_PER_MM * p[0], h / 2 - PX_PER_MM * p[1]
-    u = (xx - w / 2) / zoom + tex.shape[1] / 2 + PX_PER_MM * p[0]
-    v = (yy - h / 2) / zoom + tex.shape[0] / 2 + PX_PER_MM * p[1]
-    img = map_coordinates(tex, [v, u], order=1, mode="nearest")
-    socket = np.exp(-(((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * (0.09 * w * zoom) ** 2)))
-    img = img + 110 * socket
-    r = np.hypot((xx - w / 2) / (w / 2), (yy - h / 2) / (h / 2))
-    return img * np.clip(1.25 - 0.6 * r**2, 0.2, 1.0)
+class _Camera:
+    """The camera's fixed pixel grid and vignette (computed once a take, not once a view)."""
+
+    def __init__(self, h: int, w: int):
+        self.h, self.w = h, w
+        self.yy, self.xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        self.dx, self.dy = self.xx - w / 2, self.yy - h / 2
+        r = np.hypot(self.dx / (w / 2), self.dy / (h / 2))
+        self.vignette = np.clip(1.25 - 0.6 * r**2, 0.2, 1.0)
+
+    def view(self, tex: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """What the camera sees with the tip at p (mm): the plate slid by the tip's x, y and zoomed
+        by z, a bright round socket on it, inside a dark vignette."""
+        h, w = self.h, self.w
+        zoom = 95.0 / p[2]
+        cx, cy = w / 2 - PX_PER_MM * p[0], h / 2 - PX_PER_MM * p[1]
+        u = self.dx / zoom + tex.shape[1] / 2 + PX_PER_MM * p[0]
+        v = self.dy / zoom + tex.shape[0] / 2 + PX_PER_MM * p[1]
+        img = map_coordinates(tex, [v, u], order=1, mode="nearest")
+        socket = np.exp(-(((self.xx - cx) ** 2 + (self.yy - cy) ** 2) / (2 * (0.09 * w * zoom) ** 2)))
+        img = img + 110 * socket
+        return img * self.vignette
 
 
 def record_take(folder: Path, *, seed: int, offset_s: float, seconds: float = 20.0, fps: float = 30.0,
@@ -85,6 +94,7 @@ def record_take(folder: Path, *, seed: int, offset_s: float, seconds: float = 20
     w, h = size
     path = tip_path(seed, motion_scale)
     tex = _texture(rng, h, w)
+    camera = _Camera(h, w)
     # The camera's host clock: frames every 1/fps with a little timestamp jitter, the flash lit
     # from 1.0 s into the take for 0.6 s (start and end fall anywhere inside an exposure).
     n = int(seconds * fps)
@@ -95,7 +105,7 @@ def record_take(folder: Path, *, seed: int, offset_s: float, seconds: float = 20
     subs = (np.arange(5) + 0.5) / 5 * exposure_s  # the exposure, integrated over five instants
     with VideoWriter(folder / "cam0.mp4", w, h, fps, crf=crf) as vw:
         for t in frame_t:
-            img = np.mean([_view(tex, path(t + s - host_t0), h, w) for s in subs], axis=0)
+            img = np.mean([camera.view(tex, path(t + s - host_t0)) for s in subs], axis=0)
             lit = max(0.0, min(t + exposure_s, flash_off) - max(t, flash_on)) / exposure_s
             img = img + lit * 600.0 + rng.normal(0, 1.5, img.shape)
             grey = np.clip(img, 0, 255)
