@@ -65,14 +65,16 @@ class StepFailed(RuntimeError):
 
 # Imported once by the benchmark so that every forked step starts with them (importing is no work
 # torch does on threads, so forking after it is safe); any of them missing is simply not preloaded.
-# torch's compiler front end (2 s) only for the verbs that build an optimiser.
-PRELOAD = ("torch", "kornia.augmentation", "pandas", "pyarrow.parquet", "scipy.signal", "sklearn.decomposition",
-           "av", "tipsense.cli")
-PRELOAD_FOR = {"train": ("torch._dynamo",)}
+# torch and what builds on it (2 s) for every verb but `simulate`, which never imports them (a
+# benchmark whose first step fails does not wait for them), and torch's compiler front end (2 s
+# more) only for the verbs that build an optimiser.
+PRELOAD = ("pandas", "pyarrow.parquet", "scipy.signal", "av", "tipsense.cli")
+PRELOAD_TORCH = ("torch", "kornia.augmentation", "sklearn.decomposition")
+PRELOAD_FOR = {"simulate": (), "train": PRELOAD_TORCH + ("torch._dynamo",)}
 
 
 def _preload(verb: str) -> None:
-    for name in PRELOAD + PRELOAD_FOR.get(verb, ()):
+    for name in PRELOAD + PRELOAD_FOR.get(verb, PRELOAD_TORCH):
         if name not in sys.modules:
             try:
                 importlib.import_module(name)
@@ -96,11 +98,11 @@ def run_forked(args: list[str], env: dict[str, str], threads: int, script: Path 
                 os.dup2(err.fileno(), 2)
                 os.environ.clear()
                 os.environ.update(env)
-                import torch
                 from threadpoolctl import threadpool_limits
 
                 # the environment's thread counts were read when this process imported them
-                torch.set_num_threads(threads)
+                if "torch" in sys.modules:
+                    sys.modules["torch"].set_num_threads(threads)
                 threadpool_limits(threads)
                 if script is None:
                     from tipsense.cli import app
