@@ -409,6 +409,16 @@ def test_row_with_too_many_cells(motive_samples, tmp_path):
         read_motive(bad(tmp_path, motive_samples, edit))
 
 
+def test_a_quote_left_open_in_a_row_names_its_line(motive_samples, tmp_path):
+    # An unpaired quote would run its cell on to the end of the file (the csv module then gives up
+    # at its field size limit, or counts one row where there are hundreds).
+    def edit(ls):
+        ls[7] = ls[7].replace(",", ',"', 1)
+
+    with pytest.raises(InputError, match=r"bad\.csv:8: a quote opens a cell that does not end on its row"):
+        read_motive(bad(tmp_path, motive_samples, edit))
+
+
 def test_empty_row_inside_data(motive_samples, tmp_path):
     def edit(ls):
         ls[150] = ""

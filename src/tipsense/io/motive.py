@@ -110,9 +110,18 @@ def _rows(lines: list[str]) -> list[list[str]]:
 
 
 def _cell_counts(lines: list[str]) -> np.ndarray:
+    """Cells on each line (every quote closed on its own line: see read_motive)."""
     if any('"' in ln for ln in lines):  # quoted fields may hold commas: let csv count them
         return np.fromiter((len(r) for r in csv.reader(lines)), dtype=np.int64, count=len(lines))
     return np.fromiter((ln.count(",") + 1 for ln in lines), dtype=np.int64, count=len(lines))
+
+
+def _unclosed_quote(lines: list[str]) -> int | None:
+    """The first line whose quotes do not pair up (a quote inside a quoted cell is doubled), or None.
+    Such a quote would run the cell on into the lines below it: every line after it read as one
+    cell of this row."""
+    odd = [i for i, ln in enumerate(lines) if ln.count('"') % 2]
+    return odd[0] if odd else None
 
 
 def read_motive(path: str | Path) -> MotiveTake:
@@ -143,6 +152,9 @@ def read_motive(path: str | Path) -> MotiveTake:
             break
     if header_at is None:
         raise InputError(path, "no 'Frame,Time' column header row in the first 20 lines; not a Motive CSV export")
+    unclosed = _unclosed_quote(lines[: header_at + 1])
+    if unclosed is not None:
+        raise InputError(path, "a quote opens a cell that does not end on its row", line=unclosed + 1)
     head_rows = _rows(lines[1 : header_at + 1])
     colnames = head_rows[-1]
     labelled = {}  # Type / Name / ID / Parent rows, by their label cell
@@ -203,6 +215,9 @@ def read_motive(path: str | Path) -> MotiveTake:
     line0 = header_at + 2  # 1-based file line of data_lines[0]
     if not data_lines:
         raise InputError(path, "header only: the export holds no data rows", line=header_at + 1)
+    unclosed = _unclosed_quote(data_lines)
+    if unclosed is not None:
+        raise InputError(path, "a quote opens a cell that does not end on its row", line=line0 + unclosed)
     counts = _cell_counts(data_lines)
     short = np.flatnonzero(counts < n_cols)
     if short.size:
