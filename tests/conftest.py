@@ -1,4 +1,5 @@
-"""Shared test fixtures: the real samples kept in tests/data, and a fast single-threaded torch."""
+"""Shared test fixtures: the real samples kept in tests/data, a fast single-threaded torch, and each
+xdist worker on its own share of the cores (tests/cores.py)."""
 
 from __future__ import annotations
 

@@ -11,16 +11,18 @@ ALL_CORES = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") 
 
 
 def pin_xdist_worker() -> None:
-    """Put this xdist worker on a core of its own, where there are as many cores as workers. What
-    runs in it (and the processes it starts) then sizes itself to one core, as on a one-core
-    machine, instead of both workers each starting a process or thread per core of the machine and
-    fighting over them: on the 2-core CI machine the simulator's second process, SimpleCNN's
-    process beside the demo's TipNet and prepare's decoder threads cost CPU time and bought no
-    speed there."""
+    """Put this xdist worker on its own share of the cores (one each on the 2-core CI machine),
+    where there are at least as many cores as workers. What runs in it (and the processes it
+    starts) then sizes itself to that share, instead of every worker starting a process or thread
+    per core of the machine and all of them fighting over the cores: on the CI machine the
+    simulator's second process, SimpleCNN's process beside the demo's TipNet and prepare's decoder
+    threads cost CPU time and bought no speed there."""
     worker = os.environ.get("PYTEST_XDIST_WORKER", "")
     count = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
-    if worker.startswith("gw") and ALL_CORES and count <= len(ALL_CORES):
-        os.sched_setaffinity(0, {ALL_CORES[int(worker[2:]) % len(ALL_CORES)]})
+    if worker.startswith("gw") and ALL_CORES and 0 < count <= len(ALL_CORES):
+        share = len(ALL_CORES) // count
+        k = int(worker[2:]) % count
+        os.sched_setaffinity(0, set(ALL_CORES[k * share:(k + 1) * share]))
 
 
 @contextmanager
