@@ -120,8 +120,7 @@ def _unclosed_quote(lines: list[str]) -> int | None:
     """The first line whose quotes do not pair up (a quote inside a quoted cell is doubled), or None.
     Such a quote would run the cell on into the lines below it: every line after it read as one
     cell of this row."""
-    odd = [i for i, ln in enumerate(lines) if ln.count('"') % 2]
-    return odd[0] if odd else None
+    return next((i for i, ln in enumerate(lines) if '"' in ln and ln.count('"') % 2), None)
 
 
 def read_motive(path: str | Path) -> MotiveTake:
