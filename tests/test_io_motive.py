@@ -372,6 +372,13 @@ def test_nan_and_inf_text(motive_samples, tmp_path, text):
         read_motive(f)
 
 
+@pytest.mark.parametrize("text", ["inf", "12.5"])
+def test_a_frame_number_that_is_not_a_whole_number(motive_samples, tmp_path, text):
+    f = bad(tmp_path, motive_samples, _set_cell(40, 1, text))
+    with pytest.raises(InputError, match=rf"bad\.csv:40:1: frame number {float(text)!r} is not an integer"):
+        read_motive(f)
+
+
 def test_absurd_position(motive_samples, tmp_path):
     f = bad(tmp_path, motive_samples, _set_cell(60, 7, "250000.0"))  # 250 m
     with pytest.raises(InputError, match=r"bad\.csv:60: Right Hand: position x .* absurd"):

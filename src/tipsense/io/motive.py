@@ -270,9 +270,10 @@ def read_motive(path: str | Path) -> MotiveTake:
     if np.isnan(frames).any():
         i = int(np.flatnonzero(np.isnan(frames))[0])
         raise InputError(path, "missing frame number", line=line0 + i, column=frame_col + 1)
-    if np.any(frames != np.round(frames)):
-        i = int(np.flatnonzero(frames != np.round(frames))[0])
-        raise InputError(path, f"frame number {frames[i]!r} is not an integer", line=line0 + i, column=frame_col + 1)
+    not_whole = ~np.isfinite(frames) | (frames != np.round(frames))  # inf rounds to itself
+    if not_whole.any():
+        i = int(np.flatnonzero(not_whole)[0])
+        raise InputError(path, f"frame number {float(frames[i])!r} is not an integer", line=line0 + i, column=frame_col + 1)
     step = np.diff(frames)
     if np.any(step <= 0):
         i = int(np.flatnonzero(step <= 0)[0]) + 1
