@@ -106,8 +106,8 @@ def test_udp_datagrams_reach_localhost(run, clip):
 def test_corrupt_frames_are_skipped_and_counted(run, clip, tmp_path, capsys):
     data = bytearray(clip.read_bytes())
     mid = len(data) // 2
-    # 3000 bytes: the H.264 decoder conceals a smaller hole in this clip's one slice a frame, and a
-    # concealed frame decodes without an error
+    # 3000 bytes: the H.264 decoder conceals a 400-byte hole in this clip, and a concealed frame
+    # decodes without an error
     data[mid : mid + 3000] = np.random.default_rng(1).integers(0, 255, 3000, dtype=np.uint8).tobytes()
     bad = tmp_path / "damaged.mp4"
     bad.write_bytes(bytes(data))
