@@ -155,8 +155,8 @@ class VideoReader:
                 yield i, t, (frame if fmt is None else frame.to_ndarray(format=fmt))
                 i += 1
         except av.error.FFmpegError as e:
-            # A file cut short raises here with one decoder thread and ends early below with several:
-            # say how far it got either way.
+            # A file cut short raises here (one decoder thread) or ends early below (the automatic
+            # threads on two cores, for one): say how far it got either way.
             of = f" after {i} of {self.frame_count} frames (truncated or damaged?)" if self.frame_count else ""
             raise InputError(self.path, f"decoding failed{of}: {e}", frame=i) from None
         finally:
