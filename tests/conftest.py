@@ -49,6 +49,7 @@ def tiny_study(tmp_path_factory) -> Path:
 
 
 def pytest_configure(config):
+    """Each xdist worker on its own share of the cores, before any test starts a process."""
     from cores import pin_xdist_worker
 
     pin_xdist_worker()
