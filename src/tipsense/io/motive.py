@@ -116,11 +116,13 @@ def _cell_counts(lines: list[str]) -> np.ndarray:
     return np.fromiter((ln.count(",") + 1 for ln in lines), dtype=np.int64, count=len(lines))
 
 
-def _unclosed_quote(lines: list[str]) -> int | None:
-    """The first line whose quotes do not pair up (a quote inside a quoted cell is doubled), or None.
-    Such a quote would run the cell on into the lines below it: every line after it read as one
-    cell of this row."""
-    return next((i for i, ln in enumerate(lines) if '"' in ln and ln.count('"') % 2), None)
+def _refuse_unclosed_quote(path: Path, lines: list[str], first_line: int) -> None:
+    """InputError at the first of ``lines`` (file line ``first_line`` onwards) whose quotes do not
+    pair up (a quote inside a quoted cell is doubled). Such a quote would run the cell on into the
+    lines below it: every line after it read as one cell of this row."""
+    i = next((i for i, ln in enumerate(lines) if '"' in ln and ln.count('"') % 2), None)
+    if i is not None:
+        raise InputError(path, "a quote opens a cell that does not end on its row", line=first_line + i)
 
 
 def read_motive(path: str | Path) -> MotiveTake:
@@ -151,9 +153,7 @@ def read_motive(path: str | Path) -> MotiveTake:
             break
     if header_at is None:
         raise InputError(path, "no 'Frame,Time' column header row in the first 20 lines; not a Motive CSV export")
-    unclosed = _unclosed_quote(lines[: header_at + 1])
-    if unclosed is not None:
-        raise InputError(path, "a quote opens a cell that does not end on its row", line=unclosed + 1)
+    _refuse_unclosed_quote(path, lines[: header_at + 1], 1)
     head_rows = _rows(lines[1 : header_at + 1])
     colnames = head_rows[-1]
     labelled = {}  # Type / Name / ID / Parent rows, by their label cell
@@ -214,9 +214,7 @@ def read_motive(path: str | Path) -> MotiveTake:
     line0 = header_at + 2  # 1-based file line of data_lines[0]
     if not data_lines:
         raise InputError(path, "header only: the export holds no data rows", line=header_at + 1)
-    unclosed = _unclosed_quote(data_lines)
-    if unclosed is not None:
-        raise InputError(path, "a quote opens a cell that does not end on its row", line=line0 + unclosed)
+    _refuse_unclosed_quote(path, data_lines, line0)
     counts = _cell_counts(data_lines)
     short = np.flatnonzero(counts < n_cols)
     if short.size:
