@@ -216,13 +216,16 @@ def prepare_dataset(
     threads: int | None = None,
     units: str | None = None,
     min_sync_confidence: float = sync.DEFAULT_MIN_CONFIDENCE,
+    luma_factor: int = LUMA_FACTOR,
 ) -> dict:
     """Raw sessions (or study folders) -> one dataset folder at ``out``; returns the summary.
 
     ``offset`` (s, t_host = t_mocap + offset) replaces flash sync for every session;
     ``size`` is the cache's (width, height); ``threads`` the decoder threads (None: automatic);
     ``units`` ("mm", "cm", "m") the Motive exports' length unit, beating session.json and the file;
-    ``min_sync_confidence`` (0..1) how clearly the flash must stand out in each stream.
+    ``min_sync_confidence`` (0..1) how clearly the flash must stand out in each stream;
+    ``luma_factor`` the box reduction of TipNet's luma cache (an experiment's knob: models are
+    trained and judged at LUMA_FACTOR, and the CLI has no option for it).
     """
     out = Path(out)
     if out.exists():
@@ -254,7 +257,7 @@ def prepare_dataset(
         images = open_npy_memmap(tmp / "cache" / "images.npy", np.uint8, (total, h, w, 3))  # full disk: ENOSPC, not SIGBUS
         # One luma cache size for the whole dataset, from the first camera's source size (a camera of
         # another size must reduce to it by a whole factor: 960x720 does, 640x480 does not).
-        lw, lh = luma_size(*loaded[0].source_size)
+        lw, lh = luma_size(*loaded[0].source_size, luma_factor)
         luma = open_npy_memmap(tmp / "cache" / "luma.npy", np.uint8, (total, lh, lw))
         cursor = 0
         with bar:
@@ -353,7 +356,7 @@ def prepare_dataset(
             "fps": float(np.median(fps_all)),
             "cameras": sorted({c for ls in loaded for c in ls.cams}),
             "image_size": {"width": w, "height": h, "resize": RESIZE_NAME},
-            "luma_size": {"width": lw, "height": lh, "factor": LUMA_FACTOR, "resize": LUMA_NAME},
+            "luma_size": {"width": lw, "height": lh, "factor": luma_factor, "resize": LUMA_NAME},
             "source_size": {"width": src_size[0], "height": src_size[1]},
             "units": {"position": "mm", "time": "s", "servo": "deg"},
             "frames": {"total": int(len(table)), "valid": int(table["valid"].sum()), "invalid": {r: int(counts.get(r, 0)) for r in REASONS}},
