@@ -7,7 +7,8 @@ unseen takes beside the benchmark's own default and SimpleCNN runs.
     python benchmarks/luma_resolution.py --work W [--studies mixed-1,mixed-2] [--factor 3] [--quick]
 
 W is benchmarks/accuracy.py's --work after it ran those studies (it reads W/<size>/<study>/study and
-the evaluate-*.json files there). Writes W/<size>/<study>/dataset-luma<F>/, run-default-luma<F>/
+the evaluate-*.json files there; its default's figure is shown where its run-default was trained
+with today's recipe). Writes W/<size>/<study>/dataset-luma<F>/, run-default-luma<F>/
 and evaluate-default-luma<F>.json, each skipped when present, so an interrupted run resumes. The
 factor is an experiment's knob (tipsense.prepare.build.prepare_dataset's luma_factor), not a CLI
 option. Prints one line per study and one JSON line last.
@@ -39,18 +40,31 @@ def study_row(root: Path, seed: int, factor: int, epochs: int, patience: int) ->
     if not data.exists():
         prepare_dataset([root / "study"], data, progress=False, luma_factor=factor)
     if not run.exists():
-        recipe = variant_recipe("default", split="trajectory", seed=seed, epochs=epochs, patience=patience)
-        train(data, run, model="tipnet", recipe=recipe, progress=False)
+        train(data, run, model="tipnet", recipe=recipe_for(seed, epochs, patience), progress=False)
     if not scored.exists():
         write_text_atomic(scored, json.dumps(evaluate_run(run)))
     mine = json.loads(scored.read_text())
     row = {"mse_sum_mm2": mine["mse_sum_mm2"], "mse_mm2": mine["mse_mm2"], "coverage": mine.get("coverage"),
            "by_take": {t: m["mse_sum_mm2"] for t, m in mine.get("per_trajectory", {}).items()},
            "seconds": round(time.perf_counter() - t0, 1)}
-    for model in ("default", "simplecnn"):  # the benchmark's own runs on the same split
-        path = root / f"evaluate-{model}.json"
-        row[f"{model}_mse_sum_mm2"] = json.loads(path.read_text())["result"]["mse_sum_mm2"] if path.exists() else None
+    # The benchmark's own runs on the same split; its default only where it was trained with this
+    # run's recipe (a study run before the default last changed holds a former default's run).
+    mine_recipe = json.loads((run / "model.json").read_text())["recipe"]
+    for model in ("default", "simplecnn"):
+        path, meta = root / f"evaluate-{model}.json", root / f"run-{model}" / "model.json"
+        current = model != "default" or (meta.exists() and json.loads(meta.read_text()).get("recipe") == mine_recipe)
+        row[f"{model}_mse_sum_mm2"] = (json.loads(path.read_text())["result"]["mse_sum_mm2"]
+                                       if path.exists() and current else None)
     return row
+
+
+def recipe_for(seed: int, epochs: int, patience: int):
+    """The default recipe as the accuracy benchmark trains it on a study of ``seed``."""
+    return variant_recipe("default", split="trajectory", seed=seed, epochs=epochs, patience=patience)
+
+
+def _mm2(value: float | None) -> str:
+    return "not run with today's recipe" if value is None else f"{value:.1f} mm²"
 
 
 def main(argv=None) -> int:
@@ -74,10 +88,8 @@ def main(argv=None) -> int:
             ap.error(f"{root / 'study'} is missing: run benchmarks/accuracy.py --work {a.work} --studies {name} first")
         r = rows[name] = study_row(root, STUDIES[name].seed, a.factor, size.default_epochs, size.default_patience)
         base = r["default_mse_sum_mm2"]
-        print(f"{name:8s} luma/{a.factor} {r['mse_sum_mm2']:7.1f} mm²  default (luma/4) "
-              f"{base if base is None else round(base, 1)}  SimpleCNN "
-              f"{r['simplecnn_mse_sum_mm2'] if r['simplecnn_mse_sum_mm2'] is None else round(r['simplecnn_mse_sum_mm2'], 1)}",
-              flush=True)
+        print(f"{name:8s} luma/{a.factor} {r['mse_sum_mm2']:7.1f} mm²  default (luma/4) {_mm2(base)}  "
+              f"SimpleCNN {_mm2(r['simplecnn_mse_sum_mm2'])}", flush=True)
     ratios = [r["mse_sum_mm2"] / r["default_mse_sum_mm2"] for r in rows.values() if r["default_mse_sum_mm2"]]
     geo = math.exp(sum(math.log(v) for v in ratios) / len(ratios)) if ratios else None
     print(json.dumps({"benchmark": "luma_resolution", "factor": a.factor, "size": size.name,
