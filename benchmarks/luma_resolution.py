@@ -63,6 +63,13 @@ def recipe_for(seed: int, epochs: int, patience: int):
     return variant_recipe("default", split="trajectory", seed=seed, epochs=epochs, patience=patience)
 
 
+def geomean_ratio(rows: dict, model: str) -> dict:
+    """This factor's MSE over ``model``'s, geometric mean over the studies that have both."""
+    ratios = {n: r["mse_sum_mm2"] / r[f"{model}_mse_sum_mm2"] for n, r in rows.items() if r[f"{model}_mse_sum_mm2"]}
+    mean = math.exp(sum(math.log(v) for v in ratios.values()) / len(ratios)) if ratios else None
+    return {"value": mean, "studies": sorted(ratios)}
+
+
 def _mm2(value: float | None) -> str:
     return "not run with today's recipe" if value is None else f"{value:.1f} mm²"
 
@@ -90,10 +97,9 @@ def main(argv=None) -> int:
         base = r["default_mse_sum_mm2"]
         print(f"{name:8s} luma/{a.factor} {r['mse_sum_mm2']:7.1f} mm²  default (luma/4) {_mm2(base)}  "
               f"SimpleCNN {_mm2(r['simplecnn_mse_sum_mm2'])}", flush=True)
-    ratios = [r["mse_sum_mm2"] / r["default_mse_sum_mm2"] for r in rows.values() if r["default_mse_sum_mm2"]]
-    geo = math.exp(sum(math.log(v) for v in ratios) / len(ratios)) if ratios else None
     print(json.dumps({"benchmark": "luma_resolution", "factor": a.factor, "size": size.name,
-                      "geomean_ratio_to_default": geo, "studies": rows}))
+                      **{f"geomean_ratio_to_{m}": geomean_ratio(rows, m) for m in ("default", "simplecnn")},
+                      "studies": rows}))
     return 0
 
 

@@ -66,6 +66,7 @@ VARIANTS: dict[str, dict] = {
     "no-vision-first": {"vision_first_epochs": 0},  # the gate, trained with the windows alone
     "single-fusion": {"arch": {"fusion": "single"}},  # vision first, no camera-only estimate
     "vision-first-5": {"vision_first_epochs": 5},
+    "vision-first-8": {"vision_first_epochs": 8},  # as many epochs as the benchmark gives SimpleCNN
     "vision-first-30": {"vision_first_epochs": 30},  # the frozen image path fitted for longer
     "expert-weight-0.5": {"expert_weight": 0.5},
     # the image path: the former patch-stem trunk, at its channels and twice them (with two cameras or one)
