@@ -230,6 +230,8 @@ def prepare_dataset(
     out = Path(out)
     if out.exists():
         raise OutputExistsError(out)
+    if luma_factor < 1:
+        raise TipsenseError(f"luma_factor {luma_factor!r}: expected a whole factor of at least 1")
     if units is not None and units not in UNIT_NAMES:
         raise TipsenseError(f"--units {units!r}: expected mm, cm or m")
     folders = expand_sessions([Path(p) for p in sessions])
