@@ -148,10 +148,9 @@ def test_luma_cache_at_another_factor(prepared, tiny_study, tmp_path):
     """An experiment's dataset with TipNet's luma reduced by 2 instead of 4: at 80x60 each row is what
     the live estimator computes from the decoded frame, info.json says so, and every label is the
     default's."""
-    import av
+    from deploy_helpers import luma_clip
 
     from tipsense.prepare.build import prepare_dataset
-    from tipsense.prepare.reduce import luma_small
 
     finer = tmp_path / "luma2"
     prepare_dataset([tiny_study], finer, size=SIZE, progress=False, luma_factor=2)
@@ -161,12 +160,10 @@ def test_luma_cache_at_another_factor(prepared, tiny_study, tmp_path):
     assert (finer / "frames.parquet").read_bytes() == (prepared / "frames.parquet").read_bytes()
     fr = pd.read_parquet(finer / "frames.parquet")
     luma = np.load(finer / "cache" / "luma.npy", mmap_mode="r")
-    rows = fr[(fr.trajectory == "s002") & (fr.camera == "cam0")]
-    with av.open(str(tiny_study / "s002" / "cam0.mp4")) as c:
-        for i, frame in enumerate(c.decode(video=0)):
-            if i % 29 == 0:
-                ci = int(rows.loc[rows.frame_index == i, "cache_index"].iloc[0])
-                assert np.array_equal(luma[ci], luma_small(frame, (80, 60)))
+    rows = fr[(fr.trajectory == "s002") & (fr.camera == "cam0")].sort_values("frame_index")
+    live = luma_clip(tiny_study / "s002" / "cam0.mp4", (80, 60))
+    assert len(live) == len(rows)
+    np.testing.assert_array_equal(luma[rows["cache_index"].to_numpy()], live[rows["frame_index"].to_numpy()])
 
 
 def test_duplicate_session_names_get_unique_trajectory_ids(tiny_study, tmp_path):
