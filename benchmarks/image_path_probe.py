@@ -4,6 +4,7 @@ takes of one trajectory split and scored on its test takes.
 
     python benchmarks/image_path_probe.py --data DATASET [--arch softargmax,seedlike-narrow,...]
                                           [--seeds 0,1,2] [--epochs 10]
+    python benchmarks/image_path_probe.py --data DATASET --arch seedlike --input 224 [--seeds 0]
     python benchmarks/image_path_probe.py --data DATASET --simplecnn-grey [--seeds 0]
 
 Architectures (``--arch``):
@@ -14,6 +15,10 @@ Architectures (``--arch``):
 - ``seedlike-stride``: the same with stride-2 convolutions in place of the maxes;
 - ``seedlike-avg``: with 2x2 averages in place of the maxes;
 - ``seedlike-softargmax``: the seed-like trunk with the soft-argmax head.
+
+``--input 224`` feeds the probes SimpleCNN's own input instead: the dataset's 224x224 image cache
+(cam0, the seed's antialiased resize of the whole 480x360 frame), as grey. Same probe, same recipe:
+does the image path need SimpleCNN's pixels or SimpleCNN's training?
 
 ``--simplecnn-grey`` trains the seed's SimpleCNN with its own recipe (tipsense.learn.train) once on the
 colour frames and once on their luma copied to three channels: does SimpleCNN read colour?
@@ -93,12 +98,34 @@ def _frames(seq, split: dict, part: str):
     return np.concatenate(xs), np.concatenate(ys), np.array(conds)
 
 
-def probe(data: Path, arch: str, seed: int, epochs: int) -> dict:
+def _grey(im: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 colour -> (...) uint8 luma (BT.601 weights)."""
+    y = im.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    return np.clip(np.rint(y), 0, 255).astype(np.uint8)
+
+
+def _frames_224(ds, split: dict, part: str):
+    """SimpleCNN's input instead: the dataset's 224x224 image cache (cam0), as grey."""
+    rows = D.split_rows(ds, split, part)
+    grey = np.empty((len(rows), *ds.images.shape[1:3]), np.uint8)
+    for i in range(0, len(rows), 1024):
+        grey[i:i + 1024] = _grey(ds.read_images(rows[i:i + 1024]))
+    f = ds.frames.iloc[rows]
+    conds = f["condition"].fillna("").to_numpy() if "condition" in f else np.array([""] * len(rows))
+    return grey, f[["x", "y", "z"]].to_numpy(np.float64), conds
+
+
+def probe(data: Path, arch: str, seed: int, epochs: int, source: str = "luma") -> dict:
     torch.manual_seed(seed)
-    split = D.make_split(D.open_dataset(data), "trajectory", seed=seed)  # the split `train --seed` makes
-    seq = open_sequences(data, cameras=("cam0",))
-    x_tr, y_tr, _ = _frames(seq, split, "train")
-    x_te, y_te, c_te = _frames(seq, split, "test")
+    ds = D.open_dataset(data)
+    split = D.make_split(ds, "trajectory", seed=seed)  # the split `train --seed` makes
+    if source == "luma":
+        seq = open_sequences(data, cameras=("cam0",))
+        x_tr, y_tr, _ = _frames(seq, split, "train")
+        x_te, y_te, c_te = _frames(seq, split, "test")
+    else:
+        x_tr, y_tr, _ = _frames_224(ds, split, "train")
+        x_te, y_te, c_te = _frames_224(ds, split, "test")
     ym, ys = y_tr.mean(0), y_tr.std(0)
     pm, ps = x_tr.mean() / 255, x_tr.std() / 255
     net = Probe(arch, x_tr.shape[1:])
@@ -126,7 +153,7 @@ def probe(data: Path, arch: str, seed: int, epochs: int) -> dict:
                                    for i in range(0, len(x_te), 256)]) * ys + ym
         err2 = ((pred - y_te) ** 2).sum(1)
         hist.append(float(err2.mean()))
-    return {"arch": arch, "seed": seed, "mse_sum_mm2": hist[-1], "mean_last5": float(np.mean(hist[-5:])),
+    return {"arch": arch, "input": source, "seed": seed, "mse_sum_mm2": hist[-1], "mean_last5": float(np.mean(hist[-5:])),
             "by_condition": {c: float(err2[c_te == c].mean()) for c in np.unique(c_te)}, "per_epoch": hist}
 
 
@@ -139,8 +166,7 @@ def simplecnn_grey(data: Path, seed: int, out: Path) -> list[dict]:
     colour_reader = D.Dataset.read_images
 
     def grey_reader(self, rows_):
-        im = colour_reader(self, rows_).astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
-        return np.repeat(np.clip(np.rint(im), 0, 255).astype(np.uint8)[..., None], 3, axis=-1)
+        return np.repeat(_grey(colour_reader(self, rows_))[..., None], 3, axis=-1)
 
     for name, reader in (("simplecnn-rgb", colour_reader), ("simplecnn-grey", grey_reader)):
         D.Dataset.read_images = reader
@@ -162,6 +188,8 @@ def main(argv=None) -> int:
     ap.add_argument("--arch", default=",".join(ARCHS))
     ap.add_argument("--seeds", default="0", help="comma-separated split and initialisation seeds")
     ap.add_argument("--epochs", type=int, default=10)
+    ap.add_argument("--input", choices=("luma", "224"), default="luma",
+                    help="TipNet's luma cache (120x90) or SimpleCNN's 224x224 image cache as grey")
     ap.add_argument("--simplecnn-grey", action="store_true", help="SimpleCNN on colour against luma instead")
     args = ap.parse_args(argv)
     seeds = [int(v) for v in args.seeds.split(",")]
@@ -178,7 +206,7 @@ def main(argv=None) -> int:
         for seed in seeds:
             for arch in archs:
                 t0 = time.perf_counter()
-                rows.append(probe(args.data, arch, seed, args.epochs) | {"seconds": round(time.perf_counter() - t0, 1)})
+                rows.append(probe(args.data, arch, seed, args.epochs, args.input) | {"seconds": round(time.perf_counter() - t0, 1)})
     for r in rows:
         print(f"seed {r['seed']} {r['arch']:20s} {r['mse_sum_mm2']:8.1f} mm²"
               + (f" (last five epochs {r['mean_last5']:.1f})" if "mean_last5" in r else "") + "  "
