@@ -47,15 +47,24 @@ def study_row(root: Path, seed: int, factor: int, epochs: int, patience: int) ->
     row = {"mse_sum_mm2": mine["mse_sum_mm2"], "mse_mm2": mine["mse_mm2"], "coverage": mine.get("coverage"),
            "by_take": {t: m["mse_sum_mm2"] for t, m in mine.get("per_trajectory", {}).items()},
            "seconds": round(time.perf_counter() - t0, 1)}
-    # The benchmark's own runs on the same split; its default only where it was trained with this
-    # run's recipe (a study run before the default last changed holds a former default's run).
-    mine_recipe = json.loads((run / "model.json").read_text())["recipe"]
+    return row | benchmark_figures(root, run)
+
+
+def benchmark_figures(root: Path, run: Path) -> dict:
+    """The benchmark's own runs on the same split: SimpleCNN's MSE, and its default's only where it
+    was trained with ``run``'s recipe but for where the image path started (a study run before the
+    default last changed holds a former default's run); None where there is none."""
+    def recipe(path: Path) -> dict:
+        return {k: v for k, v in json.loads(path.read_text())["recipe"].items() if k != "image_path_init"}
+
+    mine_recipe = recipe(run / "model.json")
+    out = {}
     for model in ("default", "simplecnn"):
         path, meta = root / f"evaluate-{model}.json", root / f"run-{model}" / "model.json"
-        current = model != "default" or (meta.exists() and json.loads(meta.read_text()).get("recipe") == mine_recipe)
-        row[f"{model}_mse_sum_mm2"] = (json.loads(path.read_text())["result"]["mse_sum_mm2"]
+        current = model != "default" or (meta.exists() and recipe(meta) == mine_recipe)
+        out[f"{model}_mse_sum_mm2"] = (json.loads(path.read_text())["result"]["mse_sum_mm2"]
                                        if path.exists() and current else None)
-    return row
+    return out
 
 
 def recipe_for(seed: int, epochs: int, patience: int):
@@ -70,6 +79,15 @@ def geomean_ratio(rows: dict, model: str) -> dict:
     return {"value": mean, "studies": sorted(ratios)}
 
 
+def chosen_studies(ap: argparse.ArgumentParser, a: argparse.Namespace) -> tuple:
+    """The size (--quick or the full one) and the names of --studies; an argparse error for an unknown one."""
+    names = a.studies.split(",")
+    unknown = [n for n in names if n not in STUDIES]
+    if unknown:
+        ap.error(f"unknown study {unknown[0]!r}; choose from {', '.join(STUDIES)}")
+    return (QUICK if a.quick else FULL), names
+
+
 def _mm2(value: float | None) -> str:
     return "not run with today's recipe" if value is None else f"{value:.1f} mm²"
 
@@ -81,11 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--factor", type=int, default=3, help="box factor of TipNet's luma (the default's is 4)")
     ap.add_argument("--quick", action="store_true", help="accuracy.py --quick's studies and epochs")
     a = ap.parse_args(argv)
-    size = QUICK if a.quick else FULL
-    names = a.studies.split(",")
-    unknown = [n for n in names if n not in STUDIES]
-    if unknown:
-        ap.error(f"unknown study {unknown[0]!r}; choose from {', '.join(STUDIES)}")
+    size, names = chosen_studies(ap, a)
     if a.factor < 1:
         ap.error("--factor must be at least 1")
     rows = {}

@@ -28,6 +28,7 @@ def train(
     orientation: bool = typer.Option(None, "--orientation/--no-orientation", help="tipnet: also estimate the tip's rotation (the default)."),
     input_norm: str = typer.Option(None, help="tipnet: dataset (standardise pixels with the training frames' statistics; the default) or image (each image with its own mean and spread, for rigs whose lighting changes between takes)."),
     vision_epochs: int = typer.Option(None, "--vision-epochs", help="tipnet: epochs of vision first, the image path fitted frame by frame before the windows and then kept fixed (default: as many as --epochs, at most 20; 0: off)."),
+    image_path_init: Path = typer.Option(None, "--image-path-init", help="tipnet: start the image path (trunk and camera-only head) from these weights, written by `tipsense pretrain`, instead of a random initialisation; vision first then runs from them."),
     batch_size: int = typer.Option(None, help="Global batch size: frames for the seed's networks (default 32, split across ranks under torchrun), windows of 32 frames for tipnet (default 8)."),
     lr: float = typer.Option(None, help="Adam learning rate (default 1e-3 for the seed's networks, 3e-3 with cosine decay for tipnet)."),
     patience: int = typer.Option(None, help="Stop after this many epochs without a better validation figure (default 8)."),
@@ -45,6 +46,7 @@ def train(
                   split=split, jitter=jitter, normalize=normalize, epochs=epochs, seed=seed, camera=camera,
                   batch_size=batch_size, lr=lr, patience=patience, servo=servo, temporal=temporal,
                   orientation=orientation, vision_first_epochs=vision_epochs, arch=arch or None,
+                  image_path_init=None if image_path_init is None else str(image_path_init),
                   cameras=None if cameras is None else [c.strip() for c in cameras.split(",") if c.strip()])
     import os
 
@@ -67,6 +69,32 @@ def train(
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)
+
+
+@app.command()
+@user_errors
+def pretrain(
+    dataset: Path = typer.Argument(..., help="Dataset folder written by `tipsense prepare` (a twin corpus of many builds, say): every take trains."),
+    out: Path = typer.Option(..., "--out", help="Weights file to write (safetensors), for `tipsense train --image-path-init`."),
+    epochs: int = typer.Option(6, min=1, help="Epochs over every labelled frame."),
+    seed: int = typer.Option(0, help="Seed for the initialisation, frame order and light jitter."),
+    cameras: str = typer.Option("cam0,cam1", help="The cameras, primary first, as the runs that start from it will fuse them."),
+    json_out: bool = typer.Option(False, "--json", help="Print the summary as one JSON line."),
+):
+    """Pretrain TipNet's image path frame by frame on a dataset, for runs to start from."""
+    import sys
+
+    from ..learn.pretrain import pretrain_image_path
+    from ..learn.recipe import TipNetRecipe
+
+    names = tuple(c.strip() for c in cameras.split(",") if c.strip())
+    s = pretrain_image_path(dataset, out, epochs=epochs, seed=seed, recipe=TipNetRecipe(cameras=names),
+                            progress=sys.stderr.isatty())
+    if json_out:
+        print_json(s)
+    else:
+        typer.echo(f"{out}: the image path fitted to {s['frames']} frames of {s['takes']} takes, "
+                   f"train MSE {s['train_mse'][-1]:.4f} (standardised) after {epochs} epochs")
 
 
 @app.command()

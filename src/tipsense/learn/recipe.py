@@ -59,6 +59,9 @@ class TipNetRecipe:
     vision_first_epochs: int | None = None
     vision_first_batch: int = 32  # single frames a step
     vision_first_lr: float = 1e-3
+    # the image path's starting weights instead of a random initialisation: a safetensors file of
+    # its trunk and camera-only head (`tipsense pretrain`, tipsense.learn.pretrain); None: random
+    image_path_init: str | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "cameras", tuple(self.cameras))

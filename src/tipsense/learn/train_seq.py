@@ -36,6 +36,7 @@ from .batching import Batcher, statistics
 from .loop import cosine_rate, optimizer_step, progress_bar, run_epochs
 from .losses import window_loss
 from .perturb import drop_runs, servo_gain_offset, window_light_jitter
+from .pretrain import load_image_path
 from .recipe import TipNetRecipe
 from .rollout import validate_takes
 from .run_folder import load_checkpoint, read_metrics, record_epoch, save_model_atomic
@@ -129,6 +130,10 @@ def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, s
 
     torch.manual_seed(recipe.seed)
     net = build_model(model, outputs=3, input_size=seq.luma_size, **arch_options(recipe))
+    # which weights the image path started from (a resumed run has its own, and its checkpoint says)
+    image_path_init = state.get("image_path_init") if resume else None
+    if recipe.image_path_init is not None and not resume:
+        image_path_init = load_image_path(net, recipe.image_path_init)
     arch = dict(net.options)  # the full architecture, defaults included
     recipe = dataclasses.replace(recipe, arch={k: v for k, v in arch.items() if k not in _ARCH_FIELDS})
     stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"], net.servo_history)
@@ -177,9 +182,12 @@ def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, s
         "dataset": {"path": str(Path(dataset).resolve()), "fingerprint": seq.fingerprint},
         "split": {"kind": split_obj["kind"], **counts},
     }
+    if image_path_init is not None:
+        meta["image_path_init"] = image_path_init  # which weights, exactly (the recipe names the path)
     judged = net if ema is None else ema.module
     checkpoint = {"recipe": recipe_json, "statistics": stats, "normalization": meta["normalization"],
-                  "targets": meta["targets"], "dataset": meta["dataset"]}
+                  "targets": meta["targets"], "dataset": meta["dataset"],
+                  **({"image_path_init": image_path_init} if image_path_init is not None else {})}
     t_all = time.perf_counter()
     stopped_early = run_epochs(
         label=model, unit="windows", epochs=recipe.epochs, state=state, history=history, patience=recipe.patience,
