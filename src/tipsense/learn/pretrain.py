@@ -5,7 +5,8 @@ initialisation (``TipNetRecipe.image_path_init``, ``tipsense train --image-path-
 On a study a lab records (30 takes, a third of them loaded), 18 training takes show the camera
 few contacts and pushes; a corpus of other builds shows it many. Vision first still runs on the
 study from the pretrained weights, so the image path ends up fitted to the study's own rig
-(docs/experiments.md, 2026-12-25: a pretrained image path).
+(docs/experiments.md, 2026-12-25: "Where mixed-1 and mixed-2 are lost, and an image path
+pretrained on a twin corpus").
 """
 
 from __future__ import annotations
