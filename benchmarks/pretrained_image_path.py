@@ -26,13 +26,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from accuracy import STUDIES
-from cli_steps import tipsense_command
+from cli_steps import Steps
 from luma_resolution import _mm2, benchmark_figures, chosen_studies, geomean_ratio, recipe_for
 
 from tipsense.fsutil import write_text_atomic
@@ -44,20 +43,13 @@ CORPUS_TAKES, CORPUS_SECONDS = 24, 12.0
 PRETRAIN_SEED = 100
 
 
-def make_corpus(corpus: Path, seeds: list[int], takes: int, seconds: float, size: str) -> Path:
-    """Simulate one study per seed and prepare them all into one dataset (each step skipped when done)."""
-    cli = tipsense_command()
-    studies = []
-    for seed in seeds:
-        out = corpus / f"c{seed}"
-        if not out.exists():
-            subprocess.run([*cli, "simulate", "--out", str(out), "--trajectories", str(takes), "--seconds",
-                            str(seconds), "--seed", str(seed), "--size", size, "--workers", "1"], check=True)
-        studies.append(str(out))
-    data = corpus / "dataset"
-    if not data.exists():
-        subprocess.run([*cli, "prepare", *studies, "--out", str(data), "--size", "32x32", "--no-progress"], check=True)
-    return data
+def make_corpus(steps: Steps, corpus: Path, seeds: list[int], takes: int, seconds: float, size: str) -> Path:
+    """Simulate one study per seed and prepare them all into one dataset (resumable steps)."""
+    studies = tuple(steps.folder(corpus / f"c{seed}", steps.cli(
+        "simulate", "--out", corpus / f"c{seed}", "--trajectories", takes, "--seconds", seconds, "--seed", seed,
+        "--size", size, "--workers", 1), f"corpus: simulate seed {seed}") for seed in seeds)
+    return steps.folder(corpus / "dataset", steps.cli("prepare", *studies, "--out", corpus / "dataset", "--size", "32x32",
+                                                      "--no-progress"), "corpus: prepare", after=studies)
 
 
 def study_row(root: Path, seed: int, weights: Path, epochs: int, patience: int) -> dict:
@@ -95,7 +87,7 @@ def main(argv=None) -> int:
             ap.error(f"{a.work / size.name / name / 'dataset'} is missing: run benchmarks/accuracy.py --work {a.work} "
                      f"--studies {name} first")
     takes, seconds = (size.takes, size.seconds) if a.quick else (CORPUS_TAKES, CORPUS_SECONDS)
-    data = make_corpus(a.corpus, seeds, takes, seconds, size.size)
+    data = make_corpus(Steps(), a.corpus, seeds, takes, seconds, size.size)
     weights = a.corpus / "image_path.safetensors"
     if not weights.exists():
         pretrain_image_path(data, weights, epochs=a.pretrain_epochs, seed=PRETRAIN_SEED)

@@ -28,7 +28,7 @@ from ..models import build_model
 from .batching import Batcher, statistics
 from .loop import progress_bar
 from .perturb import window_light_jitter
-from .recipe import TipNetRecipe
+from .recipe import TipNetRecipe, arch_options
 from .vision_first import pretrain_vision
 
 # What is pretrained: what vision first fits (tipsense.learn.vision_first.vision_parameters), the
@@ -51,8 +51,7 @@ def pretrain_image_path(dataset, out, *, epochs: int = 6, seed: int = 0, recipe:
     takes = [seq.takes[t] for t in seq.trajectories]
     masks = [np.ones(len(tk.t), bool) for tk in takes]
     torch.manual_seed(seed)
-    net = build_model("tipnet", outputs=3, input_size=seq.luma_size, cameras=len(recipe.cameras), servo=recipe.servo,
-                      temporal=recipe.temporal, orientation=recipe.orientation, **recipe.arch)
+    net = build_model("tipnet", outputs=3, input_size=seq.luma_size, **arch_options(recipe))
     net.set_statistics(**statistics(seq, takes, masks, net.servo_history))
     net.channels_last()
     batcher = Batcher(seq, takes, masks, torch.device("cpu"), net.servo_history)

@@ -85,6 +85,12 @@ class TipNetRecipe:
         return dataclasses.replace(self, vision_first_epochs=min(self.epochs, VISION_FIRST_EPOCHS))
 
 
+def arch_options(recipe: TipNetRecipe) -> dict[str, Any]:
+    """What ``build_model`` needs of a TipNet recipe besides the input size."""
+    return {"cameras": len(recipe.cameras), "servo": bool(recipe.servo), "temporal": recipe.temporal,
+            "orientation": bool(recipe.orientation), **recipe.arch}
+
+
 @dataclass(frozen=True)
 class SeedRecipe:
     """How one of the seed's networks (SimpleCNN and its family) is trained: the seed's recipe."""

@@ -88,12 +88,6 @@ def train_windows_epoch(model, batcher: Batcher, optimizer, recipe: TipNetRecipe
             "train_mse": float((per_axis * tstd.detach().cpu().double().numpy() ** 2).mean())}
 
 
-def arch_options(recipe: TipNetRecipe) -> dict[str, Any]:
-    """What ``build_model`` needs besides the input size."""
-    return {"cameras": len(recipe.cameras), "servo": bool(recipe.servo), "temporal": recipe.temporal,
-            "orientation": bool(recipe.orientation), **recipe.arch}
-
-
 def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, settings: dict[str, Any],
         resume: bool, device: torch.device, progress: bool, world: int, model: str = "tipnet") -> dict[str, Any]:
     """Train a sequence model into ``work`` (the run folder being written); returns the summary.
@@ -129,7 +123,7 @@ def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, s
         raise InputError(seq.path, f"the {recipe.split} split left no training or validation frames")
 
     torch.manual_seed(recipe.seed)
-    net = build_model(model, outputs=3, input_size=seq.luma_size, **arch_options(recipe))
+    net = build_model(model, outputs=3, input_size=seq.luma_size, **RC.arch_options(recipe))
     # which weights the image path started from (a resumed run has its own, and its checkpoint says)
     image_path_init = state.get("image_path_init") if resume else None
     if recipe.image_path_init is not None and not resume:
