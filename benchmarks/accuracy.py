@@ -9,7 +9,9 @@ Studies: three seeds with the conditions mixed, one of payloads only, one of pus
 free takes (the base marker on, as in the seed). Per study and model: Euclidean and per-axis MSE,
 the same by recording condition, orientation error, under-reach above 45 deg of bend (the mean
 signed x error there, benchmarks/under_reach.py), 68/95 % interval coverage; and the ratios
-default / SimpleCNN and default / servo-history with their geometric mean over the studies.
+default / SimpleCNN and default / servo-history with their geometric mean over the studies. The
+default is also trained from a random image path (`default-scratch`, `--image-path-init random`):
+what the weights tipsense ships, pretrained on a twin corpus of other seeds and builds, are worth.
 
 Every step (simulate, prepare, train, evaluate, baseline) runs the `tipsense` CLI into its own
 folder or JSON file under --work/<size>/<study>/ and is skipped when complete, so an interrupted
@@ -68,15 +70,19 @@ FULL = Size("full", takes=30, seconds=15.0, size="480x360", default_epochs=20, d
 QUICK = Size("quick", takes=5, seconds=4.0, size="96x72", default_epochs=2, default_patience=2,
              simplecnn_epochs=1, simplecnn_patience=1)
 
-NETWORKS = ("default", "simplecnn")
+# the default, SimpleCNN, and the default with its image path started from random instead of the
+# weights tipsense ships (pretrained on a twin corpus whose seeds no study here uses); in the order trained
+NETWORKS = ("default", "simplecnn", "default-scratch")
 BASELINES = ("servo-history", "mean")
 MODELS = NETWORKS + BASELINES
 UNDER_REACH_ABOVE_DEG = 45.0
+RATIOS_TO = ("simplecnn", "servo-history", "default-scratch")  # the default's MSE over each of these
 
 
 def train_args(model: str, size: Size, seed: int) -> list[str]:
-    if model == "default":
-        return ["--epochs", size.default_epochs, "--patience", size.default_patience, "--seed", seed]
+    if model in ("default", "default-scratch"):
+        return ["--epochs", size.default_epochs, "--patience", size.default_patience, "--seed", seed,
+                *(["--image-path-init", "random"] if model == "default-scratch" else [])]
     return ["--model", "simplecnn", "--jitter", "0.2", "--normalize", "--epochs", size.simplecnn_epochs,
             "--patience", size.simplecnn_patience, "--seed", seed]
 
@@ -119,8 +125,7 @@ def run_study(steps: Steps, root: Path, name: str, study: Study, size: Size) -> 
             "baseline", data, "--method", method, "--run", root / "run-default", "--json"), f"{name}: baseline {method}",
             after=(root / "run-default",)))
     default = models["default"]["mse_sum_mm2"]
-    ratios = {"default/simplecnn": default / models["simplecnn"]["mse_sum_mm2"],
-              "default/servo-history": default / models["servo-history"]["mse_sum_mm2"]}
+    ratios = {f"default/{m}": default / models[m]["mse_sum_mm2"] for m in RATIOS_TO}
     split = json.loads((root / "run-default" / "split.json").read_text())
     return {"seed": study.seed, "conditions": study.conditions, "marker": study.marker,
             "takes": {part: len(split[part]) for part in ("train", "val", "test")}, "test_takes": split["test"],
@@ -175,8 +180,8 @@ def main(argv=None) -> int:
         except StepFailed as e:
             print(f"accuracy: {e}", file=sys.stderr)
             return 1
-    geomean = {k: geometric_mean([r["ratios"][k] for r in results.values()])
-               for k in ("default/simplecnn", "default/servo-history")}
+    geomean = {f"default/{m}": geometric_mean([r["ratios"][f"default/{m}"] for r in results.values()])
+               for m in RATIOS_TO}
     summary = {"benchmark": "accuracy", "size": {"name": size.name, "takes": size.takes, "seconds": size.seconds,
                                                  "camera": size.size}, "studies": results, "geomean": geomean,
                "seconds": time.perf_counter() - t0, "seconds_in_steps": steps.seconds}

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from tipsense.fsutil import atomic_file, write_text_atomic  # noqa: E402
 
-LABELS = {"default": "default", "simplecnn": "SimpleCNN (seed recipe)", "servo-history": "`servo-history`",
+LABELS = {"default": "default", "default-scratch": "default, image path from random", "simplecnn": "SimpleCNN (seed recipe)", "servo-history": "`servo-history`",
           "mean": "`mean`"}
 
 
@@ -63,21 +63,23 @@ def study_table(name: str, r: dict) -> list[str]:
 
 
 def ratio_table(summary: dict) -> list[str]:
-    lines = ["| study | default ÷ SimpleCNN | default ÷ `servo-history` |", "|---|---|---|"]
+    keys = list(summary["geomean"])  # default/<model>
+    lines = ["| study | " + " | ".join(f"default ÷ {LABELS.get(k.split('/', 1)[1])}" for k in keys) + " |",
+             "|---" * (len(keys) + 1) + "|"]
     for name, r in summary["studies"].items():
-        lines.append(f"| {name} | {r['ratios']['default/simplecnn']:.2f}x | {r['ratios']['default/servo-history']:.2f}x |")
+        lines.append(f"| {name} | " + " | ".join(f"{_num(r['ratios'].get(k), '.2f')}x" for k in keys) + " |")
     g = summary["geomean"]
-    lines.append(f"| **geometric mean** | **{_num(g['default/simplecnn'], '.2f')}x** | "
-                 f"**{_num(g['default/servo-history'], '.2f')}x** |")
+    lines.append("| **geometric mean** | " + " | ".join(f"**{_num(g[k], '.2f')}x**" for k in keys) + " |")
     return lines
 
 
 def timing_lines(summary: dict) -> list[str]:
-    lines = ["| study | " + " | ".join(["simulate", "prepare", "train default", "train SimpleCNN", "rest"]) + " | total s |",
-             "|---" * 7 + "|"]
+    runs = [m for m in LABELS if any(f"run-{m}" in r["step_seconds"] for r in summary["studies"].values())]
+    heads = ["simulate", "prepare", *(f"train {LABELS[m]}" for m in runs), "rest"]
+    lines = ["| study | " + " | ".join(heads) + " | total s |", "|---" * (len(heads) + 2) + "|"]
     for name, r in summary["studies"].items():
         s = {k: (v or 0.0) for k, v in r["step_seconds"].items()}
-        main = [s.get("study", 0), s.get("dataset", 0), s.get("run-default", 0), s.get("run-simplecnn", 0)]
+        main = [s.get("study", 0), s.get("dataset", 0), *(s.get(f"run-{m}", 0) for m in runs)]
         rest = sum(s.values()) - sum(main)
         lines.append(f"| {name} | " + " | ".join(f"{v:.0f}" for v in [*main, rest]) + f" | {sum(s.values()):.0f} |")
     return lines

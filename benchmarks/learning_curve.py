@@ -33,12 +33,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from accuracy import FULL, NETWORKS, QUICK, train_args  # noqa: E402
+from accuracy import FULL, QUICK, train_args  # noqa: E402
 from accuracy_report import LABELS  # noqa: E402
 from cli_steps import BENCHMARKS, StepFailed, Steps, takes_for_training  # noqa: E402
 from tipsense.fsutil import atomic_file, write_text_atomic  # noqa: E402
 
 CONDITIONS = "free,contact,payload,push"
+CURVE_NETWORKS = ("default", "simplecnn")  # accuracy.py's networks but default-scratch
 
 
 def study_sessions(study: Path) -> list[Path]:
@@ -61,7 +62,7 @@ def mean_baseline_mse(train_data: Path, split: dict, test_data: Path) -> float:
 def plot(points: list[dict], path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(6.0, 4.0))
     takes = [p["train_takes"] for p in points]
-    for model in (*NETWORKS, "mean"):
+    for model in (*CURVE_NETWORKS, "mean"):
         ax.plot(takes, [p["mse_sum_mm2"][model] for p in points], "o-" if model != "mean" else "--",
                 label=LABELS.get(model, model).strip("`") + (" baseline" if model == "mean" else ""))
     ax.set_xscale("log", base=2)
@@ -124,7 +125,7 @@ def main(argv=None) -> int:
             data = steps.folder(work / f"dataset-{n}", steps.cli("prepare", *sessions[:m], "--out", work / f"dataset-{n}",
                                                                  "--no-progress"), f"prepare {m} takes", after=(study,))
             point = {"train_takes": n, "dataset_takes": m, "mse_sum_mm2": {}, "mse_mm2": {}}
-            for model in NETWORKS:
+            for model in CURVE_NETWORKS:
                 run = steps.folder(work / f"run-{n}-{model}", steps.cli(
                     "train", data, "--out", work / f"run-{n}-{model}", *train_args(model, size, a.seed)), f"train {model}",
                     after=(data,))

@@ -51,24 +51,25 @@ def study_row(root: Path, seed: int, factor: int, epochs: int, patience: int) ->
 
 
 def benchmark_figures(root: Path, run: Path) -> dict:
-    """The benchmark's own runs on the same split: SimpleCNN's MSE, and its default's only where it
-    was trained with ``run``'s recipe but for where the image path started (a study run before the
-    default last changed holds a former default's run); None where there is none."""
+    """The benchmark's own runs on the same split: SimpleCNN's MSE, and as the default's that of its
+    run with ``run``'s recipe (`default` or `default-scratch`, by where the image path started; a
+    study run before the default last changed holds a former default's run); None where there is none."""
     def recipe(path: Path) -> dict:
-        return {k: v for k, v in json.loads(path.read_text())["recipe"].items() if k != "image_path_init"}
+        return json.loads(path.read_text())["recipe"]
+
+    def mse(model: str) -> float | None:
+        path = root / f"evaluate-{model}.json"
+        return json.loads(path.read_text())["result"]["mse_sum_mm2"] if path.exists() else None
 
     mine_recipe = recipe(run / "model.json")
-    out = {}
-    for model in ("default", "simplecnn"):
-        path, meta = root / f"evaluate-{model}.json", root / f"run-{model}" / "model.json"
-        current = model != "default" or (meta.exists() and recipe(meta) == mine_recipe)
-        out[f"{model}_mse_sum_mm2"] = (json.loads(path.read_text())["result"]["mse_sum_mm2"]
-                                       if path.exists() and current else None)
-    return out
+    same = [m for m in ("default", "default-scratch")
+            if (root / f"run-{m}" / "model.json").exists() and recipe(root / f"run-{m}" / "model.json") == mine_recipe]
+    return {"default_mse_sum_mm2": mse(same[0]) if same else None, "simplecnn_mse_sum_mm2": mse("simplecnn")}
 
 
 def recipe_for(seed: int, epochs: int, patience: int):
-    """The default recipe as the accuracy benchmark trains it on a study of ``seed``."""
+    """The default recipe from a random image path (the shipped one is pretrained at the default's
+    luma size), as the accuracy benchmark trains `default-scratch` on a study of ``seed``."""
     return variant_recipe("default", split="trajectory", seed=seed, epochs=epochs, patience=patience)
 
 

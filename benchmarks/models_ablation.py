@@ -60,8 +60,9 @@ def main() -> None:
         if name not in VARIANTS:
             sys.exit(f"unknown variant {name!r}; choose from {', '.join(VARIANTS)}")
         t0 = time.perf_counter()
+        # from a random image path: the shipped one fits the default's trunk alone
         train(a.data, root / name, model="tipnet", split=a.split, epochs=a.epochs, patience=8, progress=False,
-              **VARIANTS[name])
+              image_path_init="random", **VARIANTS[name])
         rows.append(_row(f"tipnet {name}", evaluate_run(root / name), time.perf_counter() - t0))
         print(f"done: {rows[-1]['name']}: {rows[-1]['mse_sum_mm2']:.2f} mm²", file=sys.stderr, flush=True)
     if a.simplecnn_epochs > 0:

@@ -80,7 +80,9 @@ VARIANTS: dict[str, dict] = {
 
 def variant_recipe(name: str, *, split: str, seed: int, epochs: int, patience: int) -> TipNetRecipe:
     """The default recipe of a run of this benchmark with ``name``'s fields replaced."""
-    base = TipNetRecipe(split=split, seed=seed, epochs=epochs, patience=patience)
+    # from a random image path: the variants change the trunk the shipped one was pretrained for,
+    # and what is compared is what the rest of the recipe does (as these runs always did)
+    base = TipNetRecipe(split=split, seed=seed, epochs=epochs, patience=patience, image_path_init="random")
     return dataclasses.replace(base, **VARIANTS[name])
 
 

@@ -40,7 +40,7 @@ def test_every_model_is_judged_on_the_same_test_takes(first_run):
     root, p = first_run
     summary = json.loads(p.stdout.strip().splitlines()[-1])
     study = summary["studies"]["mixed-0"]
-    assert set(study["models"]) == {"default", "simplecnn", "servo-history", "mean"}
+    assert set(study["models"]) == {"default", "default-scratch", "simplecnn", "servo-history", "mean"}
     n_frames = {m["n_frames"] for m in study["models"].values()}
     assert min(n_frames) > 0
     assert study["takes"]["test"] == len(study["test_takes"]) >= 1
@@ -52,6 +52,13 @@ def test_every_model_is_judged_on_the_same_test_takes(first_run):
     assert 0 <= study["models"]["default"]["coverage"]["95"] <= 1
     assert study["models"]["simplecnn"]["coverage"] is None
     assert "under_reach" in study["models"]["simplecnn"]
+    # the default starts from the shipped image path, default-scratch from a random one, and that is all
+    # that sets them apart
+    folder = study_folder(root)
+    default, scratch = (json.loads((folder / f"run-{m}" / "model.json").read_text())
+                        for m in ("default", "default-scratch"))
+    assert default["image_path_init"]["parts"] and "image_path_init" not in scratch
+    assert {k for k in default["recipe"] if default["recipe"][k] != scratch["recipe"][k]} == {"image_path_init"}
 
 
 @pytest.mark.slow
@@ -64,6 +71,7 @@ def test_ratios_and_geometric_mean_come_from_the_clis_figures(first_run):
     assert summary["studies"]["mixed-0"]["ratios"]["default/simplecnn"] == pytest.approx(ratio)
     assert summary["geomean"]["default/simplecnn"] == pytest.approx(ratio)  # one study: its own ratio
     assert math.isfinite(summary["geomean"]["default/servo-history"])
+    assert math.isfinite(summary["geomean"]["default/default-scratch"])
 
 
 @pytest.mark.slow

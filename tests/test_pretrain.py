@@ -1,6 +1,6 @@
-"""A run that starts from a pretrained image path: `tipsense pretrain` writes the weights, `train
---image-path-init` starts from them and records which, and weights of another shape are refused
-with the file named."""
+"""A run that starts from a pretrained image path: the one tipsense ships by default, or weights
+`tipsense pretrain` writes and `train --image-path-init` names; the run records which, a trunk of
+another shape is refused with the file named, and a head for another input size is left out."""
 
 from __future__ import annotations
 
@@ -9,12 +9,14 @@ import json
 
 import pytest
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from typer.testing import CliRunner
 
 from tipsense.cli import app
 from tipsense.errors import InputError
-from tipsense.learn.pretrain import PRETRAINED_PARTS, load_image_path
+from tipsense.learn.pretrain import PRETRAINED_PARTS, TWIN_IMAGE_PATH, image_path_file, load_image_path
+from tipsense.learn.recipe import TipNetRecipe, saved_recipe, to_json
 from tipsense.models import build_model
 
 LUMA = (40, 30)  # the tiny study's luma cache (160x120 reduced by 4)
@@ -53,23 +55,26 @@ def test_pretrain_writes_an_image_path_a_run_starts_from(tmp_path, tmp_path_fact
     meta = json.loads((run / "model.json").read_text())
     assert meta["recipe"]["image_path_init"] == str(weights)
     assert meta["image_path_init"]["sha256"] == hashlib.sha256(weights.read_bytes()).hexdigest()
+    assert meta["image_path_init"]["parts"] == ["trunk", "camera_only_head"]  # pretrained at this size
 
     # a weights file is never overwritten
     r = CliRunner().invoke(app, ["pretrain", str(data), "--out", str(weights), "--epochs", "1"])
     assert r.exit_code != 0 and str(weights) in _error_line(r.output)
 
 
-def test_an_image_path_of_another_shape_is_refused_naming_the_file(tmp_path):
-    other = build_model("tipnet", input_size=(64, 48))  # another luma size: the head reads another map
-    wrong_size = tmp_path / "other_size.safetensors"
-    save_file({k: v.contiguous() for k, v in other.state_dict().items() if k.startswith(PRETRAINED_PARTS)},
-              str(wrong_size))
+def _image_path_of(net) -> dict[str, torch.Tensor]:
+    return {k: v.contiguous() for k, v in net.state_dict().items() if k.startswith(PRETRAINED_PARTS)}
+
+
+def test_an_image_path_for_another_trunk_or_no_image_path_is_refused_naming_the_file(tmp_path):
+    wrong_trunk = tmp_path / "narrow.safetensors"
+    save_file(_image_path_of(build_model("tipnet", input_size=LUMA, widths=(8, 16, 32))), str(wrong_trunk))
     seed_net = tmp_path / "simplecnn.safetensors"
     save_file({k: v.contiguous() for k, v in build_model("simplecnn").state_dict().items()}, str(seed_net))
     not_weights = tmp_path / "notes.safetensors"
     not_weights.write_text("not a tensor file")
 
-    for path, says in ((wrong_size, "camera_only_head.0.weight"), (seed_net, "not a TipNet image path"),
+    for path, says in ((wrong_trunk, "trunk.0.0.weight"), (seed_net, "not a TipNet image path"),
                        (not_weights, "not a safetensors file"), (tmp_path / "missing.safetensors", "not found")):
         net = build_model("tipnet", input_size=LUMA)
         before = {k: v.clone() for k, v in net.state_dict().items()}
@@ -78,3 +83,43 @@ def test_an_image_path_of_another_shape_is_refused_naming_the_file(tmp_path):
         assert str(path) in str(e.value) and says in str(e.value), str(e.value)
         # nothing was loaded halfway
         assert all(torch.equal(before[k], v) for k, v in net.state_dict().items())
+
+
+def test_an_image_path_for_another_input_size_gives_its_trunk_alone(tmp_path):
+    # the trunk's convolutions fit any luma size; the camera-only head reads the map of its own
+    other = build_model("tipnet", input_size=(64, 48))
+    weights = tmp_path / "other_size.safetensors"
+    save_file(_image_path_of(other), str(weights))
+    net = build_model("tipnet", input_size=LUMA)
+    head_before = {k: v.clone() for k, v in net.state_dict().items() if k.startswith("camera_only_head.")}
+    record = load_image_path(net, weights)
+    assert record["parts"] == ["trunk"]
+    state = net.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in _image_path_of(other).items() if k.startswith("trunk."))
+    assert all(torch.equal(state[k], v) for k, v in head_before.items())
+
+
+def test_the_shipped_image_path_is_whole_for_the_default_at_480x360():
+    # a 480x360 camera's luma is cached at 120x90: the size and the two cameras it was pretrained for
+    with safe_open(str(TWIN_IMAGE_PATH), "pt") as f:
+        made = json.loads(f.metadata()["tipsense"])
+    assert made["luma_size"] == [120, 90] and made["cameras"] == ["cam0", "cam1"] and made["takes"] >= 96
+    net = build_model("tipnet", input_size=(120, 90))
+    assert load_image_path(net, image_path_file("twin"))["parts"] == ["trunk", "camera_only_head"]
+    assert image_path_file("random") is None
+
+
+def test_a_default_run_starts_from_the_shipped_image_path(tmp_path_factory, tiny_study):
+    from deploy_helpers import trained_tipnet
+
+    meta = json.loads((trained_tipnet(tmp_path_factory, tiny_study) / "model.json").read_text())
+    assert meta["recipe"]["image_path_init"] == "twin"
+    assert meta["image_path_init"]["sha256"] == hashlib.sha256(TWIN_IMAGE_PATH.read_bytes()).hexdigest()
+    assert meta["image_path_init"]["parts"] == ["trunk"]  # the tiny study's 40x30 luma: not the head's map
+
+
+def test_a_run_recorded_before_the_shipped_image_path_reads_as_a_random_start(tmp_path):
+    recipe = to_json(TipNetRecipe())
+    del recipe["image_path_init"]
+    assert saved_recipe(TipNetRecipe, {"recipe": recipe}, tmp_path).image_path_init == "random"
+    assert saved_recipe(TipNetRecipe, {"recipe": to_json(TipNetRecipe())}, tmp_path).image_path_init == "twin"

@@ -124,7 +124,10 @@ def test_a_frame_unlike_the_training_frames_is_unfamiliar_and_updates_nothing(ti
     pairs = [(_textured(300 + k)[0], _textured(400 + k)[0]) for k in range(3)]
     with TipEstimator.load(tipnet) as est:
         nov = [est.estimate(p, servo_deg=10.0).novelty for p in pairs]
-    limit = float(np.median(nov))
+    # halfway between the two lowest: a limit equal to one of them would leave that frame to the
+    # last bit of each backend's arithmetic (ONNX Runtime's differs from PyTorch's)
+    low = sorted(nov)
+    limit = float((low[0] + low[1]) / 2)
     with torch.no_grad():
         model.novelty_limit.fill_(limit)
     strict = tmp_path / "strict"

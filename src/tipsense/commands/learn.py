@@ -28,7 +28,7 @@ def train(
     orientation: bool = typer.Option(None, "--orientation/--no-orientation", help="tipnet: also estimate the tip's rotation (the default)."),
     input_norm: str = typer.Option(None, help="tipnet: dataset (standardise pixels with the training frames' statistics; the default) or image (each image with its own mean and spread, for rigs whose lighting changes between takes)."),
     vision_epochs: int = typer.Option(None, "--vision-epochs", help="tipnet: epochs of vision first, the image path fitted frame by frame before the windows and then kept fixed (default: as many as --epochs, at most 20; 0: off)."),
-    image_path_init: Path = typer.Option(None, "--image-path-init", help="tipnet: start the image path (trunk and camera-only head) from these weights, written by `tipsense pretrain`, instead of a random initialisation; vision first then runs from them."),
+    image_path_init: str = typer.Option(None, "--image-path-init", help="tipnet: where the image path (trunk and camera-only head) starts: twin (the weights tipsense ships, pretrained on a twin corpus of many builds; the default), random, or a weights file written by `tipsense pretrain`; vision first then runs from it."),
     batch_size: int = typer.Option(None, help="Global batch size: frames for the seed's networks (default 32, split across ranks under torchrun), windows of 32 frames for tipnet (default 8)."),
     lr: float = typer.Option(None, help="Adam learning rate (default 1e-3 for the seed's networks, 3e-3 with cosine decay for tipnet)."),
     patience: int = typer.Option(None, help="Stop after this many epochs without a better validation figure (default 8)."),
@@ -46,7 +46,7 @@ def train(
                   split=split, jitter=jitter, normalize=normalize, epochs=epochs, seed=seed, camera=camera,
                   batch_size=batch_size, lr=lr, patience=patience, servo=servo, temporal=temporal,
                   orientation=orientation, vision_first_epochs=vision_epochs, arch=arch or None,
-                  image_path_init=None if image_path_init is None else str(image_path_init),
+                  image_path_init=image_path_init,
                   cameras=None if cameras is None else [c.strip() for c in cameras.split(",") if c.strip()])
     import os
 

@@ -1,6 +1,7 @@
 """TipNet's image path pretrained: vision first over every labelled frame of a dataset (a twin corpus
 of many builds, say), saved as a safetensors file that a run starts from instead of a random
-initialisation (``TipNetRecipe.image_path_init``, ``tipsense train --image-path-init``).
+initialisation (``TipNetRecipe.image_path_init``, ``tipsense train --image-path-init``). tipsense
+ships one such file, which a new run starts from by default ("twin").
 
 On a study a lab records (30 takes, a third of them loaded), 18 training takes show the camera
 few contacts and pushes; a corpus of other builds shows it many. Vision first still runs on the
@@ -34,6 +35,10 @@ from .vision_first import pretrain_vision
 # What is pretrained: what vision first fits (tipsense.learn.vision_first.vision_parameters), the
 # trunk's BatchNorm statistics included; the spatial head of the default ("flat") has no weights.
 PRETRAINED_PARTS = ("trunk.", "camera_only_head.")
+# The weights tipsense ships (recipe image_path_init "twin"): the default's image path pretrained on
+# a twin corpus of 96 takes over 12 builds whose seeds no benchmark study uses, for the 120x90 luma
+# of a 480x360 camera and two cameras. benchmarks/twin_image_path.py rebuilds it (docs/models.md).
+TWIN_IMAGE_PATH = Path(__file__).with_name("pretrained") / "twin_image_path.safetensors"
 
 
 def pretrain_image_path(dataset, out, *, epochs: int = 6, seed: int = 0, recipe: TipNetRecipe | None = None,
@@ -51,6 +56,7 @@ def pretrain_image_path(dataset, out, *, epochs: int = 6, seed: int = 0, recipe:
     takes = [seq.takes[t] for t in seq.trajectories]
     masks = [np.ones(len(tk.t), bool) for tk in takes]
     torch.manual_seed(seed)
+    # from a random start whatever the recipe's image_path_init: this is what makes such weights
     net = build_model("tipnet", outputs=3, input_size=seq.luma_size, **arch_options(recipe))
     net.set_statistics(**statistics(seq, takes, masks, net.servo_history))
     net.channels_last()
@@ -71,9 +77,18 @@ def pretrain_image_path(dataset, out, *, epochs: int = 6, seed: int = 0, recipe:
     return summary
 
 
-def load_image_path(net, path) -> dict[str, str]:
+def image_path_file(init: str) -> Path | None:
+    """The weights file a recipe's ``image_path_init`` names: the shipped one for "twin", none for
+    "random", else the path given."""
+    return {"twin": TWIN_IMAGE_PATH, "random": None}.get(init, Path(init))
+
+
+def load_image_path(net, path) -> dict[str, Any]:
     """Put the image path saved at ``path`` into ``net`` (a new TipNet); an error naming the file
-    when it is not a TipNet image path of this shape. Returns what model.json records of it."""
+    when it is not a TipNet image path whose trunk has this shape. The trunk's convolutions fit any
+    input size and camera count, the camera-only head only the ones it was pretrained for: it is
+    loaded where it fits and left random where it does not. Returns what model.json records of it
+    (the file, its sha256 and the parts loaded)."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "image path weights not found (write them with `tipsense pretrain`)")
@@ -82,13 +97,22 @@ def load_image_path(net, path) -> dict[str, str]:
     except (SafetensorError, OSError) as e:
         raise InputError(path, f"not a safetensors file ({e})") from None
     foreign = sorted(k for k in state if not k.startswith(PRETRAINED_PARTS))
-    if foreign or not state:
-        raise InputError(path, f"not a TipNet image path (holds {foreign[0] if foreign else 'no tensor'!r})")
+    if foreign or not any(k.startswith("trunk.") for k in state):
+        raise InputError(path, f"not a TipNet image path (holds {foreign[0] if foreign else 'no trunk'!r})")
     own = net.state_dict()
-    for k, v in state.items():
-        if k not in own or own[k].shape != v.shape:
-            have = "no such tensor" if k not in own else f"shape {tuple(own[k].shape)}"
-            raise InputError(path, f"{k} is {tuple(v.shape)}, this TipNet has {have}: pretrained for "
-                                   "another input size, camera count or trunk")
-    net.load_state_dict(state, strict=False)
-    return {"path": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+
+    def fits(k: str) -> bool:
+        return k in own and own[k].shape == state[k].shape
+
+    trunk = sorted(k for k in own if k.startswith("trunk."))
+    wrong = next((k for k in trunk if k not in state or not fits(k)), None) or next(
+        (k for k in state if k.startswith("trunk.") and k not in own), None)
+    if wrong is not None:
+        have = f"shape {tuple(own[wrong].shape)}" if wrong in own else "no such tensor"
+        saved = f"{tuple(state[wrong].shape)}" if wrong in state else "missing"
+        raise InputError(path, f"{wrong} is {saved} there, this TipNet has {have}: pretrained for another trunk "
+                               "(start from --image-path-init random, or pretrain this one)")
+    head = [k for k in state if k.startswith("camera_only_head.")]
+    parts = ["trunk"] + (["camera_only_head"] if head and all(fits(k) for k in head) else [])
+    net.load_state_dict({k: v for k, v in state.items() if k.split(".", 1)[0] in parts}, strict=False)
+    return {"path": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "parts": parts}

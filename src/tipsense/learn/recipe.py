@@ -59,9 +59,10 @@ class TipNetRecipe:
     vision_first_epochs: int | None = None
     vision_first_batch: int = 32  # single frames a step
     vision_first_lr: float = 1e-3
-    # the image path's starting weights instead of a random initialisation: a safetensors file of
-    # its trunk and camera-only head (`tipsense pretrain`, tipsense.learn.pretrain); None: random
-    image_path_init: str | None = None
+    # where the image path starts (tipsense.learn.pretrain): "twin", the weights tipsense ships,
+    # pretrained on a twin corpus of many builds; "random", a random initialisation; or the path of
+    # a safetensors file of its trunk and camera-only head written by `tipsense pretrain`
+    image_path_init: str = "twin"
 
     def __post_init__(self):
         object.__setattr__(self, "cameras", tuple(self.cameras))
@@ -73,6 +74,8 @@ class TipNetRecipe:
             raise TipsenseError(f"burn_in ({self.burn_in}) must be at least 0 and below window ({self.window})")
         if not self.cameras:
             raise TipsenseError("--cameras names no camera")
+        if not self.image_path_init:
+            raise TipsenseError("--image-path-init needs twin, random or a weights file")
         if self.vision_first_epochs is not None and self.vision_first_epochs < 0:
             raise TipsenseError("--vision-epochs must be at least 0")
         if not 0.0 <= self.coast_share <= 1.0 or not 0.0 <= self.ema_decay < 1.0:
@@ -172,6 +175,8 @@ def saved_recipe(cls: type, saved: dict[str, Any], where: Path) -> Recipe:
             fields["arch"] = {**FORMER_DEFAULT_ARCH, **fields.get("arch", {})}
             fields.setdefault("vision_first_epochs", 0)  # older than vision first
             fields.setdefault("stop_on", "mse")  # older than the score
+    if cls is TipNetRecipe and fields.get("image_path_init") is None:
+        fields["image_path_init"] = "random"  # a run from before the shipped image path (or from a random one)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(fields) - names)
     if unknown:

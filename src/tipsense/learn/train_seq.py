@@ -36,7 +36,7 @@ from .batching import Batcher, statistics
 from .loop import cosine_rate, optimizer_step, progress_bar, run_epochs
 from .losses import window_loss
 from .perturb import drop_runs, servo_gain_offset, window_light_jitter
-from .pretrain import load_image_path
+from .pretrain import image_path_file, load_image_path
 from .recipe import TipNetRecipe
 from .rollout import validate_takes
 from .run_folder import load_checkpoint, read_metrics, record_epoch, save_model_atomic
@@ -126,8 +126,9 @@ def fit(dataset, work: Path | None, out: Path, *, recipe: TipNetRecipe | None, s
     net = build_model(model, outputs=3, input_size=seq.luma_size, **RC.arch_options(recipe))
     # which weights the image path started from (a resumed run has its own, and its checkpoint says)
     image_path_init = state.get("image_path_init") if resume else None
-    if recipe.image_path_init is not None and not resume:
-        image_path_init = load_image_path(net, recipe.image_path_init)
+    weights = image_path_file(recipe.image_path_init)
+    if weights is not None and not resume:
+        image_path_init = load_image_path(net, weights)
     arch = dict(net.options)  # the full architecture, defaults included
     recipe = dataclasses.replace(recipe, arch={k: v for k, v in arch.items() if k not in _ARCH_FIELDS})
     stats = state.get("statistics") if resume else statistics(seq, takes, masks["train"], net.servo_history)
