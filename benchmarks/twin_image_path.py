@@ -21,7 +21,6 @@ JSON line last.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import shutil
 import sys
@@ -29,10 +28,9 @@ from pathlib import Path
 
 from accuracy import FULL, QUICK, STUDIES
 from cli_steps import Steps
-from safetensors import safe_open
 
 from tipsense.fsutil import atomic_file
-from tipsense.learn.pretrain import TWIN_IMAGE_PATH, pretrain_image_path
+from tipsense.learn.pretrain import TWIN_IMAGE_PATH, file_sha256, pretrain_image_path, pretrained_summary
 
 CORPUS_TAKES, CORPUS_SECONDS = 24, 12.0
 PRETRAIN_SEED, PRETRAIN_EPOCHS = 100, 6
@@ -45,10 +43,6 @@ def make_corpus(steps: Steps, corpus: Path, seeds: list[int], takes: int, second
         "--size", size, "--workers", 1), f"corpus: simulate seed {seed}") for seed in seeds)
     return steps.folder(corpus / "dataset", steps.cli("prepare", *studies, "--out", corpus / "dataset", "--size", "32x32",
                                                       "--no-progress"), "corpus: prepare", after=studies)
-
-
-def sha256(path: Path) -> str | None:
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
 
 
 def main(argv=None) -> int:
@@ -70,16 +64,14 @@ def main(argv=None) -> int:
     weights = a.corpus / "image_path.safetensors"
     if not weights.exists():
         pretrain_image_path(data, weights, epochs=PRETRAIN_EPOCHS, seed=PRETRAIN_SEED)
-    with safe_open(str(weights), "pt") as f:
-        summary = json.loads(f.metadata()["tipsense"])  # what pretrain_image_path recorded
-    shipped = sha256(TWIN_IMAGE_PATH)
+    made, shipped = file_sha256(weights), file_sha256(TWIN_IMAGE_PATH) if TWIN_IMAGE_PATH.is_file() else None
     if a.install:
         with atomic_file(TWIN_IMAGE_PATH) as tmp:
             shutil.copyfile(weights, tmp)
     print(json.dumps({"benchmark": "twin_image_path", "corpus": str(a.corpus), "corpus_seeds": seeds,
-                      "weights": str(weights), "sha256": sha256(weights), "shipped_sha256": shipped,
-                      "same_as_shipped": sha256(weights) == shipped, "installed": a.install,
-                      "pretrain": summary}))
+                      "weights": str(weights), "sha256": made, "shipped_sha256": shipped,
+                      "same_as_shipped": made == shipped, "installed": a.install,
+                      "pretrain": pretrained_summary(weights)}))
     return 0
 
 

@@ -9,13 +9,13 @@ import json
 
 import pytest
 import torch
-from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from typer.testing import CliRunner
 
 from tipsense.cli import app
 from tipsense.errors import InputError
-from tipsense.learn.pretrain import PRETRAINED_PARTS, TWIN_IMAGE_PATH, image_path_file, load_image_path
+from tipsense.learn.pretrain import (PRETRAINED_PARTS, TWIN_IMAGE_PATH, image_path_file, load_image_path,
+                                     pretrained_summary)
 from tipsense.learn.recipe import TipNetRecipe, saved_recipe, to_json
 from tipsense.models import build_model
 
@@ -101,8 +101,7 @@ def test_an_image_path_for_another_input_size_gives_its_trunk_alone(tmp_path):
 
 def test_the_shipped_image_path_is_whole_for_the_default_at_480x360():
     # a 480x360 camera's luma is cached at 120x90: the size and the two cameras it was pretrained for
-    with safe_open(str(TWIN_IMAGE_PATH), "pt") as f:
-        made = json.loads(f.metadata()["tipsense"])
+    made = pretrained_summary(TWIN_IMAGE_PATH)
     assert made["luma_size"] == [120, 90] and made["cameras"] == ["cam0", "cam1"] and made["takes"] >= 96
     net = build_model("tipnet", input_size=(120, 90))
     assert load_image_path(net, image_path_file("twin"))["parts"] == ["trunk", "camera_only_head"]

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from ..data import sequences as S
@@ -102,11 +102,10 @@ def load_image_path(net, path) -> dict[str, Any]:
     own = net.state_dict()
 
     def fits(k: str) -> bool:
-        return k in own and own[k].shape == state[k].shape
+        return k in own and k in state and own[k].shape == state[k].shape
 
-    trunk = sorted(k for k in own if k.startswith("trunk."))
-    wrong = next((k for k in trunk if k not in state or not fits(k)), None) or next(
-        (k for k in state if k.startswith("trunk.") and k not in own), None)
+    trunk = sorted({k for k in (*own, *state) if k.startswith("trunk.")})  # the net's and the file's
+    wrong = next((k for k in trunk if not fits(k)), None)
     if wrong is not None:
         have = f"shape {tuple(own[wrong].shape)}" if wrong in own else "no such tensor"
         saved = f"{tuple(state[wrong].shape)}" if wrong in state else "missing"
@@ -115,4 +114,15 @@ def load_image_path(net, path) -> dict[str, Any]:
     head = [k for k in state if k.startswith("camera_only_head.")]
     parts = ["trunk"] + (["camera_only_head"] if head and all(fits(k) for k in head) else [])
     net.load_state_dict({k: v for k, v in state.items() if k.split(".", 1)[0] in parts}, strict=False)
-    return {"path": str(path.resolve()), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "parts": parts}
+    return {"path": str(path.resolve()), "sha256": file_sha256(path), "parts": parts}
+
+
+def file_sha256(path) -> str:
+    """The sha256 of a weights file, as model.json records it."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def pretrained_summary(path) -> dict[str, Any]:
+    """What ``pretrain_image_path`` recorded in a weights file's metadata (corpus, takes, sizes, losses)."""
+    with safe_open(str(path), "pt") as f:
+        return json.loads(f.metadata()["tipsense"])
