@@ -2,10 +2,10 @@
 image path pretrained on every frame of it (tipsense.learn.pretrain), with the file compared with
 the one in the package (tipsense.learn.pretrain.TWIN_IMAGE_PATH, what `image_path_init` "twin" loads).
 
-    python benchmarks/twin_image_path.py --corpus C [--corpus-seeds 101,102,103,104] [--install] [--quick]
+    python benchmarks/twin_image_path.py --corpus C [--corpus-seeds SEED,...] [--install] [--quick]
 
-The corpus: one study per seed (24 takes x 12 s at 480x360, the conditions mixed, the marker on),
-each with its own three builds. None of its seeds is one of benchmarks/accuracy.py's studies, so the
+The corpus: one study per seed (by default 101-108; 24 takes x 12 s at 480x360, the conditions
+mixed, the marker on), each with its own three builds. None of its seeds is one of benchmarks/accuracy.py's studies, so the
 studies the default is judged on have seeds and builds it never saw (the script refuses a seed they
 use). Its takes are prepared into one dataset (the colour cache at 32x32: TipNet reads the luma
 alone), and vision first fits the default's image path (trunk and camera-only head) to every frame
@@ -32,6 +32,7 @@ from cli_steps import Steps
 from tipsense.fsutil import atomic_file
 from tipsense.learn.pretrain import TWIN_IMAGE_PATH, file_sha256, pretrain_image_path, pretrained_summary
 
+CORPUS_SEEDS = tuple(range(101, 109))  # eight studies: 192 takes over 24 builds
 CORPUS_TAKES, CORPUS_SECONDS = 24, 12.0
 PRETRAIN_SEED, PRETRAIN_EPOCHS = 100, 6
 
@@ -48,7 +49,7 @@ def make_corpus(steps: Steps, corpus: Path, seeds: list[int], takes: int, second
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--corpus", type=Path, required=True, help="folder for the corpus and the pretrained weights")
-    ap.add_argument("--corpus-seeds", default="101,102,103,104")
+    ap.add_argument("--corpus-seeds", default=",".join(map(str, CORPUS_SEEDS)))
     ap.add_argument("--install", action="store_true", help=f"copy the weights to {TWIN_IMAGE_PATH}")
     ap.add_argument("--quick", action="store_true", help="accuracy.py --quick's size: checks the chain")
     a = ap.parse_args(argv)

@@ -36,7 +36,7 @@ from .vision_first import pretrain_vision
 # trunk's BatchNorm statistics included; the spatial head of the default ("flat") has no weights.
 PRETRAINED_PARTS = ("trunk.", "camera_only_head.")
 # The weights tipsense ships (recipe image_path_init "twin"): the default's image path pretrained on
-# a twin corpus of 96 takes over 12 builds whose seeds no benchmark study uses, for the 120x90 luma
+# a twin corpus of 192 takes over 24 builds whose seeds no benchmark study uses, for the 120x90 luma
 # of a 480x360 camera and two cameras. benchmarks/twin_image_path.py rebuilds it (docs/models.md).
 TWIN_IMAGE_PATH = Path(__file__).with_name("pretrained") / "twin_image_path.safetensors"
 
