@@ -9,8 +9,8 @@ mixed, the marker on), each with its own three builds. None of its seeds is one 
 benchmarks/accuracy.py's studies, so the studies the default is judged on have seeds and builds it
 never saw (the script refuses a seed they use). Its takes are prepared into one dataset (the colour
 cache at 32x32: TipNet reads the luma alone), and vision first fits the default's image path (trunk
-and camera-only head) to every frame of every take for 6 epochs, seed 100. What the weights are worth is benchmarks/accuracy.py's
-`default` against `default-scratch`.
+and camera-only head) to every frame of every take for 6 epochs, seed 100. What the weights are
+worth is benchmarks/accuracy.py's `default` against `default-scratch`.
 
 Writes C/c<seed>/ (studies), C/dataset/ and C/image_path.safetensors, each skipped when present, so
 an interrupted run resumes; --install then copies the file into the package (atomically).
