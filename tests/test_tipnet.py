@@ -118,7 +118,7 @@ def test_a_long_run_of_unused_frames_resets_the_state_and_an_unfamiliar_frame_is
         torch.testing.assert_close(held.state, net(x[:, :1], servo[:, :1]).state)
         assert torch.equal(reset.state, torch.zeros_like(reset.state))  # 5 invalid frames > 3
         # frames further from the training features than the limit update nothing either
-        net.novelty_limit.fill_(float(held.novelty.min()) - 1.0)
+        net.novelty_drop.fill_(float(held.novelty.min()) - 1.0)
         gated = net(x, servo)
     assert gated.used.sum() == 0 and torch.equal(gated.state, torch.zeros_like(gated.state))
 

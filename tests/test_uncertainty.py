@@ -91,8 +91,10 @@ def test_calibrate_sets_the_buffers_it_reports_and_is_repeatable(setup):
     t_pos = np.array(report["position_temperature"])
     assert t_pos.shape == (3,) and (t_pos > 0).all()
     np.testing.assert_allclose(net.sigma_scale.numpy(), net.target_std.numpy() * t_pos, rtol=1e-5)
-    assert report["novelty_limit"] == validity.novelty_limit == pytest.approx(float(net.novelty_limit), rel=1e-6)
-    assert report["novelty_limit"] >= U.NOVELTY_FLOOR
+    assert report["novelty_limit"] == validity.novelty_limit >= U.NOVELTY_FLOOR
+    # the graph drops frames at the drop limit, a few times the limit that flags them
+    assert report["novelty_drop"] == validity.drop == pytest.approx(float(net.novelty_drop), rel=1e-6)
+    assert validity.drop == pytest.approx(U.NOVELTY_DROP * validity.novelty_limit)
     assert validity.coasting.growth == report["coasting_growth"] >= U.COAST_GROWTH_FLOOR
     assert validity.coasting.max_frames == COAST_FRAMES
     val = takes[2]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from tipsense.data.validity import FrameChecks, check_frames, check_moment, check_take, fit_checks
+from tipsense.data.validity import FrameChecks, Validity, check_frames, check_moment, check_take, fit_checks
 from tipsense.deploy.estimator import TipEstimator
 from tipsense.models import load_model, save_model
 
@@ -117,28 +117,54 @@ def test_invalid_frames_leave_the_state_alone_until_a_long_run_resets_it(tipnet)
         assert np.abs(after_long.xyz - straight.xyz).max() > 1e-4
 
 
-def test_a_frame_unlike_the_training_frames_is_unfamiliar_and_updates_nothing(tipnet, tmp_path):
-    """The novelty limit lives in model.json and in the graph: above it the estimate is flagged and
-    the state kept, exactly as for a flash."""
+def test_an_unfamiliar_frame_is_flagged_and_widened_and_beyond_the_drop_limit_updates_nothing(tipnet, tmp_path):
+    """Both novelty limits live in model.json and the drop limit in the graph too. Above the first
+    the estimate is flagged unfamiliar and its sigma widened by sqrt(novelty / limit), but the
+    network still reads the frame; above the drop limit the state is kept, exactly as for a flash."""
     model, meta = load_model(tipnet)
     pairs = [(_textured(300 + k)[0], _textured(400 + k)[0]) for k in range(3)]
     with TipEstimator.load(tipnet) as est:
-        nov = [est.estimate(p, servo_deg=10.0).novelty for p in pairs]
-    # halfway between the two lowest: a limit equal to one of them would leave that frame to the
+        nov = []
+        for p in pairs:
+            est.reset()
+            nov.append(est.estimate(p, servo_deg=10.0).novelty)
+    # halfway between neighbours: a limit equal to a frame's novelty would leave that frame to the
     # last bit of each backend's arithmetic (ONNX Runtime's differs from PyTorch's)
     low = sorted(nov)
-    limit = float((low[0] + low[1]) / 2)
-    with torch.no_grad():
-        model.novelty_limit.fill_(limit)
-    strict = tmp_path / "strict"
-    strict.mkdir()
-    meta["validity"]["novelty_limit"] = limit
-    save_model(strict, model, {k: v for k, v in meta.items() if k != "schema"})
+    limit, drop = float((low[0] + low[1]) / 2), float((low[1] + low[2]) / 2)
+    folders = {}
+    for name, (lim, drp) in {"loose": (None, None), "strict": (limit, drop)}.items():
+        with torch.no_grad():
+            model.novelty_drop.fill_(1e30 if drp is None else drp)
+        folders[name] = tmp_path / name
+        folders[name].mkdir()
+        meta["validity"].update(novelty_limit=lim, novelty_drop=drp)
+        save_model(folders[name], model, {k: v for k, v in meta.items() if k != "schema"})
     for backend in ("torch", "onnxruntime"):
-        with TipEstimator.load(strict, backend=backend) as est:
-            got = [est.estimate(p, servo_deg=10.0) for p in pairs]
-        assert [e.reason == "unfamiliar" for e in got] == [n > limit for n in nov], backend
-        assert any(e.valid for e in got) and not all(e.valid for e in got)
+        got = {}
+        for name, folder in folders.items():
+            with TipEstimator.load(folder, backend=backend) as est:
+                got[name] = []
+                for p in pairs:
+                    est.reset()
+                    got[name].append(est.estimate(p, servo_deg=10.0))
+        assert all(e.valid and e.coasting == 0 for e in got["loose"]), backend
+        assert [e.reason == "unfamiliar" for e in got["strict"]] == [n > limit for n in nov], backend
+        assert [e.coasting for e in got["strict"]] == [int(n > drop) for n in nov], backend  # not read: coasting
+        for n, strict, loose in zip(nov, got["strict"], got["loose"]):
+            if limit < n <= drop:  # read, flagged, widened; the same estimate as without the limits
+                np.testing.assert_allclose(strict.xyz, loose.xyz, rtol=1e-6, atol=1e-6)
+                np.testing.assert_allclose(strict.sigma_mm, np.multiply(loose.sigma_mm, np.sqrt(n / limit)), rtol=1e-5)
+            if n > drop:  # the image features replaced by the no-image vector: another estimate
+                assert np.abs(strict.xyz - loose.xyz).max() > 1e-4, backend
+
+
+def test_a_model_json_from_before_the_drop_limit_drops_at_its_one_limit():
+    """A model.json written when flagging and dropping were one limit keeps doing both at it."""
+    old = Validity.from_meta({"validity": {"novelty_limit": 7.0}})
+    assert old.drop == 7.0 and not old.read_by_network(7.5) and old.read_by_network(6.9)
+    assert Validity.from_meta({}).read_by_network(1e20)  # no limit at all: every frame read
+    assert float(old.unfamiliar_scale(28.0)) == 2.0 and float(old.unfamiliar_scale(3.0)) == 1.0
 
 
 def test_default_checks_apply_to_a_model_without_fitted_thresholds():

@@ -15,10 +15,16 @@ from the training frames' than ``novelty_limit`` (TipNet's novelty output; the l
 validation split). Callers add ``unpaired`` (cameras further apart than half a frame) and
 ``caller`` (the caller said valid=False).
 
+An unfamiliar frame is not trusted (its estimate is flagged, its sigma widened by
+``sqrt(novelty / novelty_limit)``), but the network still reads it up to ``novelty_drop``, a few
+times the limit: on unseen takes of the twin the camera was right where the limit flagged whole
+takes (a push take at 1.9x the limit: 125.6 mm² coasting on the servo, 12.2 reading the camera;
+docs/uncertainty.md). Beyond ``novelty_drop`` the frame is treated like an invalid one.
+
 The thresholds are fitted on the training frames (:func:`fit_checks`) and stored in model.json
 under ``validity``; a model without them (trained before this existed) gets :data:`DEFAULT_CHECKS`.
 
-Coasting: an invalid frame does not update TipNet's state; the estimate comes from the held state
+Coasting: an invalid (or dropped) frame does not update TipNet's state; the estimate comes from the held state
 and the servo angle, and its sigma grows with the run length (``sigma * (1 + growth * n)``, growth
 fitted on the validation split). After more than ``max_frames`` invalid frames in a row the state
 is reset: the recent past it holds is too old to mean anything.
@@ -73,13 +79,30 @@ class Validity:
     """Everything model.json's ``validity`` holds."""
 
     checks: FrameChecks = field(default_factory=FrameChecks)
-    novelty_limit: float = float("inf")
+    novelty_limit: float = float("inf")  # above it: flagged unfamiliar, sigma widened
     coasting: Coasting = field(default_factory=Coasting)
+    # above it the network drops the frame's image features (TipNet's ``novelty_drop`` buffer); a
+    # model.json without it was written when the two were one limit
+    novelty_drop: float | None = None
+
+    @property
+    def drop(self) -> float:
+        return self.novelty_limit if self.novelty_drop is None else self.novelty_drop
+
+    def read_by_network(self, novelty: np.ndarray | float) -> np.ndarray:
+        """Whether a frame that passed the cheap checks is read by the network at this novelty."""
+        return np.asarray(novelty) <= self.drop
+
+    def unfamiliar_scale(self, novelty: np.ndarray | float) -> np.ndarray:
+        """Factor on the sigma of a frame the network read: 1 up to ``novelty_limit``, then the
+        square root of how many times the limit the frame's novelty is."""
+        ratio = np.asarray(novelty, np.float64) / self.novelty_limit if np.isfinite(self.novelty_limit) else 0.0
+        return np.sqrt(np.maximum(ratio, 1.0))
 
     def to_json(self) -> dict[str, Any]:
-        return {"checks": self.checks.to_json(),
-                "novelty_limit": None if not np.isfinite(self.novelty_limit) else float(self.novelty_limit),
-                "coasting": self.coasting.to_json()}
+        finite = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
+        return {"checks": self.checks.to_json(), "novelty_limit": finite(self.novelty_limit),
+                "novelty_drop": finite(self.drop), "coasting": self.coasting.to_json()}
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where=None) -> Validity:
@@ -87,9 +110,10 @@ class Validity:
         ``where`` (the model.json or .onnx file) for keys or values it cannot use."""
         v = meta.get("validity") or {}
         try:
-            limit = v.get("novelty_limit")
+            limit, drop = v.get("novelty_limit"), v.get("novelty_drop")
             return cls(checks=FrameChecks(**{k: float(x) for k, x in (v.get("checks") or {}).items()}),
                        novelty_limit=float("inf") if limit is None else float(limit),
+                       novelty_drop=None if drop is None else float(drop),
                        coasting=Coasting(**(v.get("coasting") or {})))
         except (TypeError, ValueError, AttributeError) as e:
             raise InputError(where, f"validity: {e} (a model written by another tipsense version? retrain it, "

@@ -288,12 +288,15 @@ class TipEstimator:
         xyz, rot, self._state, sigma, sigma_deg, novelty = self._backend.step(self._frames, servo, self._state,
                                                                               reason is None)
         t2 = time.perf_counter()
-        if reason is None and novelty > self.validity.novelty_limit:
-            reason = "unfamiliar"  # the graph saw it too and kept the state
-        self._run = self._run + 1 if reason else 0
+        # the graph read the frame unless it was invalid or beyond the drop limit (then it kept the state)
+        read = reason is None and bool(self.validity.read_by_network(novelty))
+        if reason is None and (not read or novelty > self.validity.novelty_limit):
+            reason = "unfamiliar"
+        self._run = 0 if read else self._run + 1
         if self._run > self.validity.coasting.max_frames:
             self._state = self._backend.initial_state()  # the held past is too old to mean anything
-        scale = float(self.validity.coasting.scale(self._run))
+        scale = float(self.validity.coasting.scale(self._run)) * \
+            (float(self.validity.unfamiliar_scale(novelty)) if read else 1.0)
         q = quaternion_from_matrix(rot) if self.has_orientation else (None, None, None, None)
         if len(self.postprocess):
             xyz = np.asarray(self.postprocess(xyz, time.monotonic() if t is None else float(t)), dtype=np.float64)

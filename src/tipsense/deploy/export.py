@@ -14,8 +14,9 @@ Two graphs, both opset 13 with static shapes (batch 1), normalisation and target
   ``position_mm`` [1, 3], ``rotation`` [1, 3, 3] (columns are the tip frame's axes in frame B),
   ``state_out`` [1, S], which the caller feeds back as the next frame's ``state_in``, ``sigma_mm``
   [1, 3] and ``sigma_deg`` [1] (one standard deviation, calibrated) and ``novelty`` [1] (above the
-  metadata's ``validity.novelty_limit`` the frame is unfamiliar and did not update the state; the
-  caller's cheap checks, coasting growth and reset are in ``tipsense.data.validity``).
+  metadata's ``validity.novelty_limit`` the frame is unfamiliar: not to be trusted, its sigma
+  widened; above ``validity.novelty_drop`` the graph did not read it nor update the state; the
+  caller's cheap checks, widening, coasting growth and reset are in ``tipsense.data.validity``).
 
 Everything else a user needs — cameras, input size, resize method, units, servo, state size, the
 full model.json — is in the file's ``metadata_props``. Opset 13 is what TensorRT 8.2 (JetPack 4.6,
@@ -126,7 +127,8 @@ def sequence_metadata_props(meta: dict[str, Any], *, float_input: bool = False) 
         f"{STATE_OUT_NAME}: float32 [1, {s}]; {SIGMA_NAME}: float32 [1, 3] one standard deviation of x, y, z, mm; "
         f"{SIGMA_DEG_NAME}: float32 [1] one standard deviation of the orientation, deg; {NOVELTY_NAME}: float32 [1] "
         "distance of the frame's image features from the training frames' (above validity.novelty_limit: "
-        "unfamiliar, and the graph did not update the state)",
+        "unfamiliar, sigma to be widened by sqrt(novelty / novelty_limit); above validity.novelty_drop: "
+        "the graph did not read the frame nor update the state)",
         "tipsense.validity": json.dumps(meta.get("validity") or {}),
         "tipsense.units": str(meta["targets"].get("units", "mm")),
         "tipsense.model_json": json.dumps(meta),

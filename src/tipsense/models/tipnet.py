@@ -40,8 +40,9 @@ texture it has. So TipNet
 - measures how familiar the cameras' image features are: the mean squared standardised distance
   of each feature from the training frames' mean (``novelty``, about 1 for frames like the training
   data), and apart from them the same of each image's own mean and spread. A frame
-  further than ``novelty_limit`` (set on the validation split) is treated like an invalid one;
-- coasts through invalid frames: the image features of a frame marked invalid (or unfamiliar) are
+  further than ``novelty_drop`` (a few times the limit above which the host flags a frame
+  unfamiliar, both set on the validation split) is treated like an invalid one;
+- coasts through invalid frames: the image features of a frame marked invalid (or dropped) are
   replaced by a learned "no image" vector, so the estimate comes from the held state and the servo
   angle (training drops runs of frames this way), and the state is not updated.
 
@@ -68,7 +69,7 @@ LOG_SIGMA_RANGE = (-7.0, 4.0)
 # flagged corrupt by the checks); the floor keeps its standardisation finite.
 IMAGE_STD_FLOOR = 0.01
 GATE_HIDDEN = 16  # fusion "gated": the gate's width (it reads 4 numbers)
-NO_LIMIT = 1e30  # novelty_limit before calibration: no frame is unfamiliar (finite, for ONNX)
+NO_LIMIT = 1e30  # novelty_drop before calibration: no frame is dropped (finite, for ONNX)
 # The constructor's defaults before the pooled trunk, the servo history and the gate became them:
 # a model.json that leaves an option out was written with these (registry.load_model).
 FORMER_DEFAULT_ARCH = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 2, 1], "servo_history": False,
@@ -76,9 +77,13 @@ FORMER_DEFAULT_ARCH = {"stem": "patch4", "widths": [16, 32, 32], "strides": [4, 
 
 
 def _former_names(state_dict, prefix, *_):
-    """Weights saved before the camera-only estimate's head had its name load under it."""
+    """Weights saved before the camera-only estimate's head had its name load under it, and before
+    the novelty limit that drops a frame was told apart from the one that flags it (they were one,
+    ``novelty_limit``)."""
     for key in [k for k in state_dict if k.startswith(prefix + "vision_head.")]:
         state_dict[prefix + "camera_only_head." + key[len(prefix + "vision_head."):]] = state_dict.pop(key)
+    if prefix + "novelty_limit" in state_dict:
+        state_dict[prefix + "novelty_drop"] = state_dict.pop(prefix + "novelty_limit")
 
 
 class TipNetOutput(NamedTuple):
@@ -235,12 +240,12 @@ class TipNet(nn.Module):
         self.register_buffer("target_mean", torch.zeros(3))
         self.register_buffer("target_std", torch.ones(3))
         # Set after training by tipsense.uncertainty.calibrate (validation split); until then the raw
-        # head: sigma in target standard deviations, and no frame unfamiliar.
+        # head: sigma in target standard deviations, and no frame dropped.
         self.register_buffer("sigma_scale", torch.ones(3))  # mm per unit of exp(log-sigma), per axis
         self.register_buffer("sigma_rot_scale", torch.tensor(math.degrees(1.0)))  # degrees per unit
         self.register_buffer("novelty_mean", torch.zeros(self.novelty_size))
         self.register_buffer("novelty_scale", torch.ones(self.novelty_size))
-        self.register_buffer("novelty_limit", torch.tensor(NO_LIMIT))
+        self.register_buffer("novelty_drop", torch.tensor(NO_LIMIT))
         self._register_load_state_dict_pre_hook(_former_names)
 
     # -------------------------------------------------------------------------------- parts
@@ -364,8 +369,8 @@ class TipNet(nn.Module):
         return fused + g * (camera - fused), g
 
     def usable(self, novelty: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """1 where a frame is valid and no further from the training frames than the limit."""
-        return valid.reshape(-1).to(novelty.dtype) * (novelty <= self.novelty_limit).to(novelty.dtype)
+        """1 where a frame is valid and no further from the training frames than ``novelty_drop``."""
+        return valid.reshape(-1).to(novelty.dtype) * (novelty <= self.novelty_drop).to(novelty.dtype)
 
     def update(self, e: torch.Tensor, h: torch.Tensor, used: torch.Tensor) -> torch.Tensor:
         """One step of the recent-past state; a frame not used keeps the previous state."""
