@@ -70,16 +70,18 @@ class Estimate:
     qy: float | None = None
     qz: float | None = None
     qw: float | None = None
-    # False when this estimate must not be trusted (the frame did not update a sequence model's
-    # state; the estimate coasts on the held state and the servo angle); ``reason`` says why: one of
+    # False when this estimate must not be trusted (an invalid frame does not update a sequence
+    # model's state and the estimate coasts on the held state and the servo angle; an unfamiliar
+    # one is still read up to the drop limit); ``reason`` says why: one of
     # tipsense.validity.REASONS (flash, saturated, dark, frozen, corrupt, unfamiliar, unpaired, caller).
     valid: bool = True
     reason: str | None = None
     # One standard deviation of x, y, z (mm) and of the orientation (deg), calibrated on the
-    # validation split and grown while coasting (TipNet; None for the seed's networks).
+    # validation split, grown while coasting and widened on an unfamiliar frame (TipNet; None for
+    # the seed's networks).
     sigma_mm: tuple[float, float, float] | None = None
     sigma_deg: float | None = None
-    coasting: int = 0  # invalid frames in a row up to and including this one
+    coasting: int = 0  # frames in a row up to and including this one that the network did not read
     novelty: float | None = None  # the network's distance of this frame from its training frames
 
     @property
