@@ -109,3 +109,35 @@ def test_calibrate_sets_the_buffers_it_reports_and_is_repeatable(setup):
     assert report2 == report and validity2 == validity
     for k, v in net.state_dict().items():
         torch.testing.assert_close(v, buffers[k], rtol=0, atol=0, msg=k)
+
+
+def test_run_take_reads_an_unfamiliar_frame_and_drops_one_beyond_the_drop_limit(setup):
+    """Evaluation's live-like run: a frame above the novelty limit is flagged `unfamiliar` and its
+    sigma widened by sqrt(novelty / limit) but still read (the same estimate as with no limits);
+    beyond the drop limit it is not read, so the run of unread frames grows from it."""
+    from dataclasses import replace
+
+    net, seq, takes, masks = setup
+    validity, _ = U.calibrate(net, seq, takes, masks, torch.device("cpu"), seed=0)
+    tk = takes[3]
+    U._set_drop(net, 1e30)
+    free = U.run_take(net, seq, tk, torch.device("cpu"), replace(validity, novelty_limit=float("inf"), novelty_drop=None))
+    nov = free.novelty[free.valid]
+    limit, drop = (float(np.quantile(nov, q)) for q in (0.3, 0.7))
+    U._set_drop(net, drop)
+    got = U.run_take(net, seq, tk, torch.device("cpu"), replace(validity, novelty_limit=limit, novelty_drop=drop))
+    checked = free.valid  # the cheap checks passed
+    read = checked & (free.novelty <= drop)
+    between = read & (free.novelty > limit)
+    assert between.sum() > 3 and (checked & ~read).sum() > 3
+    assert (got.reason[checked & (free.novelty > limit)] == "unfamiliar").all()
+    assert (got.reason[checked & (free.novelty <= limit)] == "").all()
+    assert (got.run[between] == 0).all() and (got.run[checked & ~read] >= 1).all()
+    # the flag limit changes only the flags and the widening, not what the network reads
+    only_drop = U.run_take(net, seq, tk, torch.device("cpu"), replace(validity, novelty_limit=float("inf"),
+                                                                      novelty_drop=drop))
+    np.testing.assert_allclose(got.pos, only_drop.pos, rtol=1e-6, atol=1e-6)
+    widen = np.where(between, np.sqrt(np.maximum(free.novelty / limit, 1.0)), 1.0)
+    np.testing.assert_allclose(got.sigma_mm, only_drop.sigma_mm * widen[:, None], rtol=1e-5)
+    assert np.abs(got.pos[checked & ~read] - free.pos[checked & ~read]).max() > 1e-4  # dropped: the no-image vector
+    U._set_drop(net, validity.drop)
