@@ -24,10 +24,10 @@ docs/uncertainty.md). Beyond ``novelty_drop`` the frame is treated like an inval
 The thresholds are fitted on the training frames (:func:`fit_checks`) and stored in model.json
 under ``validity``; a model without them (trained before this existed) gets :data:`DEFAULT_CHECKS`.
 
-Coasting: an invalid (or dropped) frame does not update TipNet's state; the estimate comes from the held state
-and the servo angle, and its sigma grows with the run length (``sigma * (1 + growth * n)``, growth
-fitted on the validation split). After more than ``max_frames`` invalid frames in a row the state
-is reset: the recent past it holds is too old to mean anything.
+Coasting: an invalid (or dropped) frame does not update TipNet's state; the estimate comes from
+the held state and the servo angle, and its sigma grows with the run length (``sigma * (1 +
+growth * n)``, growth fitted on the validation split). After more than ``max_frames`` such frames
+in a row the state is reset: the recent past it holds is too old to mean anything.
 """
 
 from __future__ import annotations
