@@ -93,8 +93,8 @@ def test_calibrate_sets_the_buffers_it_reports_and_is_repeatable(setup):
     np.testing.assert_allclose(net.sigma_scale.numpy(), net.target_std.numpy() * t_pos, rtol=1e-5)
     assert report["novelty_limit"] == validity.novelty_limit >= U.NOVELTY_FLOOR
     # the graph drops frames at the drop limit, a few times the limit that flags them
-    assert report["novelty_drop"] == validity.drop == pytest.approx(float(net.novelty_drop), rel=1e-6)
-    assert validity.drop == pytest.approx(U.NOVELTY_DROP * validity.novelty_limit)
+    assert report["novelty_drop"] == validity.novelty_drop == pytest.approx(float(net.novelty_drop), rel=1e-6)
+    assert validity.novelty_drop == pytest.approx(U.NOVELTY_DROP * validity.novelty_limit)
     assert validity.coasting.growth == report["coasting_growth"] >= U.COAST_GROWTH_FLOOR
     assert validity.coasting.max_frames == COAST_FRAMES
     val = takes[2]
@@ -121,7 +121,7 @@ def test_run_take_reads_an_unfamiliar_frame_and_drops_one_beyond_the_drop_limit(
     validity, _ = U.calibrate(net, seq, takes, masks, torch.device("cpu"), seed=0)
     tk = takes[3]
     U._set_drop(net, 1e30)
-    free = U.run_take(net, seq, tk, torch.device("cpu"), replace(validity, novelty_limit=float("inf"), novelty_drop=None))
+    free = U.run_take(net, seq, tk, torch.device("cpu"), replace(validity, novelty_limit=float("inf"), novelty_drop=float("inf")))
     nov = free.novelty[free.valid]
     limit, drop = (float(np.quantile(nov, q)) for q in (0.3, 0.7))
     U._set_drop(net, drop)
@@ -140,4 +140,4 @@ def test_run_take_reads_an_unfamiliar_frame_and_drops_one_beyond_the_drop_limit(
     widen = np.where(between, np.sqrt(np.maximum(free.novelty / limit, 1.0)), 1.0)
     np.testing.assert_allclose(got.sigma_mm, only_drop.sigma_mm * widen[:, None], rtol=1e-5)
     assert np.abs(got.pos[checked & ~read] - free.pos[checked & ~read]).max() > 1e-4  # dropped: the no-image vector
-    U._set_drop(net, validity.drop)
+    U._set_drop(net, validity.novelty_drop)

@@ -162,7 +162,7 @@ def test_an_unfamiliar_frame_is_flagged_and_widened_and_beyond_the_drop_limit_up
 def test_a_model_json_from_before_the_drop_limit_drops_at_its_one_limit():
     """A model.json written when flagging and dropping were one limit keeps doing both at it."""
     old = Validity.from_meta({"validity": {"novelty_limit": 7.0}})
-    assert old.drop == 7.0 and not old.read_by_network(7.5) and old.read_by_network(6.9)
+    assert old.novelty_drop == 7.0 and not old.read_by_network(7.5) and old.read_by_network(6.9)
     assert Validity.from_meta({}).read_by_network(1e20)  # no limit at all: every frame read
     assert float(old.unfamiliar_scale(28.0)) == 2.0 and float(old.unfamiliar_scale(3.0)) == 1.0
 

@@ -81,17 +81,12 @@ class Validity:
     checks: FrameChecks = field(default_factory=FrameChecks)
     novelty_limit: float = float("inf")  # above it: flagged unfamiliar, sigma widened
     coasting: Coasting = field(default_factory=Coasting)
-    # above it the network drops the frame's image features (TipNet's ``novelty_drop`` buffer); a
-    # model.json without it was written when the two were one limit
-    novelty_drop: float | None = None
-
-    @property
-    def drop(self) -> float:
-        return self.novelty_limit if self.novelty_drop is None else self.novelty_drop
+    # above it the network drops the frame's image features (TipNet's ``novelty_drop`` buffer)
+    novelty_drop: float = float("inf")
 
     def read_by_network(self, novelty: np.ndarray | float) -> np.ndarray:
         """Whether a frame that passed the cheap checks is read by the network at this novelty."""
-        return np.asarray(novelty) <= self.drop
+        return np.asarray(novelty) <= self.novelty_drop
 
     def unfamiliar_scale(self, novelty: np.ndarray | float) -> np.ndarray:
         """Factor on the sigma of a frame the network read: 1 up to ``novelty_limit``, then the
@@ -99,10 +94,15 @@ class Validity:
         ratio = np.asarray(novelty, np.float64) / self.novelty_limit if np.isfinite(self.novelty_limit) else 0.0
         return np.sqrt(np.maximum(ratio, 1.0))
 
+    def sigma_factor(self, run: np.ndarray | int, novelty: np.ndarray | float, read: np.ndarray | bool) -> np.ndarray:
+        """Factor on the network's sigma: grown by ``run`` frames of coasting, and for a frame the
+        network ``read``, widened by its unfamiliarity."""
+        return self.coasting.scale(run) * np.where(read, self.unfamiliar_scale(novelty), 1.0)
+
     def to_json(self) -> dict[str, Any]:
-        finite = lambda v: None if v is None or not np.isfinite(v) else float(v)  # noqa: E731
+        finite = lambda v: None if not np.isfinite(v) else float(v)  # noqa: E731
         return {"checks": self.checks.to_json(), "novelty_limit": finite(self.novelty_limit),
-                "novelty_drop": finite(self.drop), "coasting": self.coasting.to_json()}
+                "novelty_drop": finite(self.novelty_drop), "coasting": self.coasting.to_json()}
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any], where=None) -> Validity:
@@ -110,10 +110,11 @@ class Validity:
         ``where`` (the model.json or .onnx file) for keys or values it cannot use."""
         v = meta.get("validity") or {}
         try:
-            limit, drop = v.get("novelty_limit"), v.get("novelty_drop")
+            limit = float("inf") if v.get("novelty_limit") is None else float(v["novelty_limit"])
+            # a model.json without the drop limit was written when flagging and dropping were one limit
+            drop = limit if v.get("novelty_drop") is None else float(v["novelty_drop"])
             return cls(checks=FrameChecks(**{k: float(x) for k, x in (v.get("checks") or {}).items()}),
-                       novelty_limit=float("inf") if limit is None else float(limit),
-                       novelty_drop=None if drop is None else float(drop),
+                       novelty_limit=limit, novelty_drop=drop,
                        coasting=Coasting(**(v.get("coasting") or {})))
         except (TypeError, ValueError, AttributeError) as e:
             raise InputError(where, f"validity: {e} (a model written by another tipsense version? retrain it, "

@@ -297,8 +297,7 @@ class TipEstimator:
         self._run = 0 if read else self._run + 1
         if self._run > self.validity.coasting.max_frames:
             self._state = self._backend.initial_state()  # the held past is too old to mean anything
-        scale = float(self.validity.coasting.scale(self._run)) * \
-            (float(self.validity.unfamiliar_scale(novelty)) if read else 1.0)
+        scale = float(self.validity.sigma_factor(self._run, novelty, read))
         q = quaternion_from_matrix(rot) if self.has_orientation else (None, None, None, None)
         if len(self.postprocess):
             xyz = np.asarray(self.postprocess(xyz, time.monotonic() if t is None else float(t)), dtype=np.float64)

@@ -93,7 +93,7 @@ def run_take(model, seq: S.SequenceData, tk: S.Take, device, validity: Validity,
     novelty = cat(lambda o: o.novelty)
     reason[(reason == "") & (~used | (novelty > validity.novelty_limit))] = "unfamiliar"
     run = _runs(~used)
-    scale = validity.coasting.scale(run) * np.where(used, validity.unfamiliar_scale(novelty), 1.0)
+    scale = validity.sigma_factor(run, novelty, used)
     return TakeRun(pos=cat(lambda o: o.pos), rot=cat(lambda o: o.rot) if model.orientation else None,
                    sigma_mm=cat(lambda o: o.sigma_mm) * scale[:, None], sigma_deg=cat(lambda o: o.sigma_deg) * scale,
                    novelty=novelty, reason=reason, run=run)
